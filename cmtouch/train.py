@@ -52,6 +52,7 @@ import torch
 from torch import nn
 
 from cmtouch.models.decoder import PAPER_CHANNELS as DECODER_CHANNELS
+from cmtouch.models.runtime import flush_denormals
 from cmtouch.models.touch import PAPER_HIDDEN, TOUCH_KEYS, Normalizer, TouchEncoder, touch_input
 from cmtouch.models.vision import PAPER_CHANNELS as VISION_CHANNELS
 from cmtouch.models.vision import VisionEncoder
@@ -660,6 +661,7 @@ def pretrain(
         torch.cuda.set_device(device)
     if config.num_threads > 0:
         torch.set_num_threads(config.num_threads)
+    flush_denormals()
     try:
         if episodes is None:
             if config.data_dir is None:

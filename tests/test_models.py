@@ -140,3 +140,13 @@ def test_synthetic_episodes_contract_and_determinism() -> None:
     assert not np.array_equal(eps[0]["camera"], other[0]["camera"])
     # the frames move: vision carries the time-varying latent touch depends on
     assert np.abs(ep["camera"][0].astype(int) - ep["camera"][-1].astype(int)).mean() > 1
+
+
+def test_flush_denormals_zeroes_denormal_floats():
+    from cmtouch.models.runtime import flush_denormals
+
+    if not flush_denormals():
+        pytest.skip("this CPU cannot flush denormals")
+    tiny = torch.tensor([1e-39], dtype=torch.float32)  # below float32's smallest normal (1.2e-38)
+    assert float(tiny * 1.0) == 0.0
+    assert float(torch.tensor([1e-30]) * 1.0) > 0.0  # normal floats are untouched

@@ -411,11 +411,13 @@ def informativeness_curve(
     import torch
 
     from cmtouch.evaluate.fewshot import FewShotConfig, fewshot_encoder, fewshot_frozen
+    from cmtouch.models.runtime import flush_denormals
     from cmtouch.models.touch import Normalizer, TouchEncoder
 
     if classifier not in ("encoder", "raw"):
         raise ValueError(f"unknown classifier {classifier!r}; valid: encoder, raw")
     torch.set_num_threads(1)  # the machine is shared: one thread avoids oversubscription stalls
+    flush_denormals()
     labels, index = np.asarray(data["labels"]), np.asarray(data["index"])
     classes = np.unique(labels)
     remap = {c: i for i, c in enumerate(classes)}

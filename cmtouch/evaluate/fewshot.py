@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from cmtouch.evaluate.features import extract_features, pool
+from cmtouch.models.runtime import flush_denormals
 
 
 @dataclasses.dataclass(frozen=True)
@@ -276,6 +277,7 @@ def _run(
     global torch RNG, which is seeded here inside ``fork_rng``); ``x_fit`` is
     the training input used for its standardisation statistics.
     """
+    flush_denormals()
     dev = torch.device(config.device)
     xt = torch.as_tensor(np.ascontiguousarray(train_x), dtype=torch.float32, device=dev)
     yt = torch.as_tensor(train_y, dtype=torch.long, device=dev)

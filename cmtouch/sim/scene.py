@@ -11,7 +11,9 @@ turns that frame per episode by editing the model's ``body_pos`` and
 World layout: the object's top sits at about z = 0 under the fingers'
 workspace (the object frame is lowered by the object's height); the hand
 hangs palm down above it with the fingers pointing along +x; the camera
-looks at the object from the front-left, slightly above.
+looks at the object from the side (−y), at the object's height, so the
+fingers close around the object in view instead of in front of it (a
+front-left view from above was occluded by the flexing hand after ~1 s).
 """
 
 from __future__ import annotations
@@ -32,6 +34,8 @@ SUBSTEPS = 16
 TIMESTEP = 1.0 / CONTROL_HZ / SUBSTEPS
 OBJECT_BODY = "object"
 CAMERA = "camera"
+#: Camera position (m, world frame); it tracks the object body.
+CAMERA_POS = (0.0, -0.24, 0.01)
 IMAGE_SIZE = 64
 
 
@@ -129,7 +133,7 @@ def build_scene(key: str | None, mount: HandMount = HandMount()) -> Scene:
     body.name = OBJECT_BODY
     cam = world.add_camera()
     cam.name = CAMERA
-    cam.pos = (0.20, -0.20, 0.14)
+    cam.pos = CAMERA_POS
     cam.mode = mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY
     cam.targetbody = OBJECT_BODY
     cam.fovy = 45.0
