@@ -230,3 +230,8 @@ def test_sklearn_and_torch_probe_agree():
     a = probes.linear_probe(x[~test], y[~test], x[test], y[test], 3, backend="sklearn")
     b = probes.linear_probe(x[~test], y[~test], x[test], y[test], 3, backend="torch")
     assert np.mean(a.predictions == b.predictions) >= 0.97
+
+
+def test_fewshot_config_rejects_negative_threads():
+    with pytest.raises(ValueError, match="num_threads"):
+        FewShotConfig(num_threads=-1)

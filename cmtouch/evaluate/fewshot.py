@@ -53,6 +53,9 @@ class FewShotConfig:
       pooling: ``"last"`` or ``"mean"`` for the encoder paths.
       eval_batch_size: episodes per forward pass at test time.
       device: torch device.
+      num_threads: CPU threads for torch (``torch.set_num_threads``, process-wide);
+        0 leaves torch's setting. On a busy 2-core machine one thread avoids the
+        oversubscription stalls that made two threads ~20× slower here.
     """
 
     hidden: tuple[int, ...] = (256, 256)
@@ -69,6 +72,7 @@ class FewShotConfig:
     pooling: str = "last"
     eval_batch_size: int = 512
     device: str = "cpu"
+    num_threads: int = 0
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.encoder_steps < 1:
@@ -83,6 +87,8 @@ class FewShotConfig:
             raise ValueError("eval_every and patience must be >= 1")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.num_threads < 0:
+            raise ValueError(f"num_threads must be >= 0 (0 = torch's setting), got {self.num_threads}")
         if self.pooling not in ("last", "mean"):
             raise ValueError(f"unknown pooling {self.pooling!r}; valid: last, mean")
 
@@ -278,6 +284,8 @@ def _run(
     the training input used for its standardisation statistics.
     """
     flush_denormals()
+    if config.num_threads > 0:
+        torch.set_num_threads(config.num_threads)
     dev = torch.device(config.device)
     xt = torch.as_tensor(np.ascontiguousarray(train_x), dtype=torch.float32, device=dev)
     yt = torch.as_tensor(train_y, dtype=torch.long, device=dev)
