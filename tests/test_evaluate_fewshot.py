@@ -234,4 +234,4 @@ def test_sklearn_and_torch_probe_agree():
 
 def test_fewshot_config_rejects_negative_threads():
     with pytest.raises(ValueError, match="num_threads"):
-        FewShotConfig(num_threads=-1)
+        FS.FewShotConfig(num_threads=-1)
