@@ -64,7 +64,7 @@ def test_touch_inputs_concatenates_official_keys():
           "shadowhand_motor/spatial_touch": np.full((3, 15), 2.0)}
     t = F.touch_inputs(ep)
     assert t.shape == (3, 63) and t.dtype == np.float32 and t[0, 0] == 1 and t[0, -1] == 2
-    with pytest.raises(ValueError, match="lacks key"):
+    with pytest.raises(ValueError, match="has no key"):
         F.touch_inputs({k: v for k, v in ep.items() if "vel" not in k})
 
 

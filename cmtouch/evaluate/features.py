@@ -31,39 +31,27 @@ import numpy as np
 import torch
 from torch import nn
 
+from cmtouch.models.touch import TOUCH_INPUT_DIM, TOUCH_KEYS, touch_input
+
 POOLINGS: tuple[str, ...] = ("last", "mean")
-TOUCH_KEYS: tuple[str, ...] = (
-    "shadowhand_motor/joints_pos",
-    "shadowhand_motor/joints_vel",
-    "shadowhand_motor/spatial_touch",
-)
-TOUCH_DIM = 63
+TOUCH_DIM = TOUCH_INPUT_DIM
 _CACHE_VERSION = 1
 
 
 def touch_inputs(episode: Mapping[str, Any]) -> np.ndarray:
-    """Builds the encoder's per-step input of one episode.
+    """The encoder's per-step input of one episode, checked to be 63 wide.
 
     Args:
       episode: dict with the official keys (see ``TOUCH_KEYS``).
 
     Returns:
-      float32 ``[T, 63]``: concat(joints_pos, joints_vel, spatial_touch).
+      float32 ``[T, 63]``: concat(joints_pos, joints_vel, spatial_touch)
+      (``cmtouch.models.touch.touch_input``, the one place that builds it).
 
     Raises:
       ValueError: a key is missing or the shapes do not line up.
     """
-    parts = []
-    for key in TOUCH_KEYS:
-        if key not in episode:
-            raise ValueError(f"episode lacks key {key!r} (has {sorted(episode)})")
-        arr = np.asarray(episode[key], dtype=np.float32)
-        if arr.ndim != 2:
-            raise ValueError(f"episode[{key!r}] must be [T, d], got shape {arr.shape}")
-        parts.append(arr)
-    if len({p.shape[0] for p in parts}) != 1:
-        raise ValueError(f"touch keys disagree on T: {[p.shape for p in parts]}")
-    out = np.concatenate(parts, axis=1)
+    out = touch_input(episode, TOUCH_KEYS)
     if out.shape[1] != TOUCH_DIM:
         raise ValueError(f"touch input has {out.shape[1]} dims, expected {TOUCH_DIM}")
     return out
