@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dm_env
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
@@ -157,3 +158,15 @@ def test_informativeness_curve_on_separable_data():
         inf.informativeness_curve(data, shots=(20,), n_test=4, classifier="raw")
     with pytest.raises(ValueError, match="classifier"):
         inf.informativeness_curve(data, classifier="svm")
+
+
+def test_informativeness_cli_writes_curve_csv_and_plot(tmp_path, capsys):
+    args = ["--classes", "0,1", "--per-class", "3", "--test", "1", "--shots", "1,2", "--classifier", "raw",
+            "--policy", "scripted", "--episode-steps", "6", "--out", str(tmp_path)]
+    assert inf.main(args) == 0
+    df = pd.read_csv(tmp_path / "informativeness_props_raw.csv")
+    assert list(df["shots"]) == [1, 2] and (df["n_classes"] == 2).all()
+    assert df["accuracy"].between(0, 1).all() and "frac_ge1" in df
+    assert (tmp_path / "informativeness_props_raw.png").stat().st_size > 0
+    with pytest.raises(SystemExit):
+        inf.main([a if a != "1,2" else "5" for a in args])  # 5 shots + 1 test need 6 episodes a class

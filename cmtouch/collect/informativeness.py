@@ -448,3 +448,81 @@ def informativeness_curve(
                          "n_test": len(test_idx), "n_classes": len(classes), "chance": 1 / len(classes),
                          "classifier": classifier})
     return pd.DataFrame(rows)
+
+
+# ---------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m cmtouch.collect.informativeness``: generate episodes, write the curve.
+
+    Writes ``informativeness_<classifier>.csv`` (one row per shot and seed) and
+    a ``.png``/``.pdf`` plot of accuracy by episodes per class into ``--out``;
+    episodes are cached (and extended) under ``--out/cache``.
+    """
+    import argparse
+    import time
+
+    p = argparse.ArgumentParser(prog="python -m cmtouch.collect.informativeness", description=main.__doc__)
+    p.add_argument("--dataset", default="props", choices=("props", "ycb"))
+    p.add_argument("--classes", default="all", help="comma-separated class ids, or 'all'")
+    p.add_argument("--per-class", type=int, required=True, help="episodes per class (test + train)")
+    p.add_argument("--test", type=int, default=10, help="test episodes per class (indices 0..test-1)")
+    p.add_argument("--shots", default="1,10,100", help="training episodes per class, comma-separated")
+    p.add_argument("--classifier", default="encoder", choices=("encoder", "raw"))
+    p.add_argument("--encoder-steps", type=int, default=600)
+    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--policy", default="mpo")
+    p.add_argument("--policy-kwargs", default="{}")
+    p.add_argument("--episode-steps", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--out", required=True)
+    a = p.parse_args(argv)
+    n_all = 48 if a.dataset == "props" else 10
+    classes = list(range(n_all)) if a.classes == "all" else [int(c) for c in a.classes.split(",")]
+    shots = [int(s) for s in a.shots.split(",")]
+    if max(shots) + a.test > a.per_class:
+        p.error(f"--shots up to {max(shots)} need --per-class >= {max(shots) + a.test}")
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = GenerationConfig(policy=a.policy, policy_kwargs=a.policy_kwargs, dataset=a.dataset,
+                           episode_steps=a.episode_steps, seed=a.seed)
+    t0 = time.time()
+    data = generate_episodes(cfg, classes, a.per_class, workers=a.workers, cache_dir=out / "cache")
+    t1 = time.time()
+    curve = informativeness_curve(data, shots=shots, n_test=a.test, classifier=a.classifier,
+                                  seeds=range(a.seeds), encoder_steps=a.encoder_steps)
+    t2 = time.time()
+    k = data["contacts"].sum(-1)
+    curve["frac_ge1"], curve["frac_ge3"] = float(np.mean(k >= 1)), float(np.mean(k >= 3))
+    curve["generate_s"], curve["classify_s"] = round(t1 - t0, 1), round(t2 - t1, 1)
+    curve["config"] = cfg.tag()
+    from cmtouch.files import atomic_write_text, save_figure
+
+    stem = out / f"informativeness_{a.dataset}_{a.classifier}"
+    atomic_write_text(stem.with_suffix(".csv"), curve.to_csv(index=False))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.2, 3.0))
+    mean = curve.groupby("shots")["accuracy"].mean()
+    ax.plot(mean.index, mean.values, "o-", label=f"{a.classifier} classifier")
+    ax.axhline(1 / len(classes), color="grey", ls=":", label="chance")
+    ax.set_xscale("log")
+    ax.set_xlabel("training episodes per class")
+    ax.set_ylabel("test accuracy")
+    ax.set_title(f"{a.dataset}: {len(classes)} classes, {a.policy} policy", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, stem)
+    print(curve.groupby("shots")["accuracy"].agg(["mean", "std", "count"]).to_string())
+    print(f"generation {t1 - t0:.0f} s, classifier {t2 - t1:.0f} s → {stem}.csv")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
