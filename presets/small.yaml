@@ -35,7 +35,7 @@ stages:
                  encoder_steps: 100, encoder_batch_size: 16, probes: false, finetune: false, num_threads: 1}
   - notebook: 04_tables.ipynb
     needs: ["03_few_shot-*"]
-    parameters: {shots: [1, 2, 5, 20]}
+    parameters: {shots: [1, 5, 20], pose_shots: [1, 2], pose_object_shot: 2}
   - notebook: 05_radar_plots.ipynb
     needs: ["03_few_shot-*"]
     parameters: {confusion_shot: 2}

@@ -148,6 +148,12 @@ def test_compare_with_paper_covers_every_supplement_cell(tmp_path):
     written = tables.write_all(df, tmp_path)
     assert {"fewshot_main", "supplement_table1", "supplement_table2", "supplement_table3", "pose_mean",
             "pose_objects_10shot", "paper_comparison"} <= set(written)
+    # A preset whose pose shots differ: its own columns, and the per-object table at its shot.
+    own = tables.write_all(df, tmp_path / "own", shots=[1, 10], pose_shots=[1], pose_object_shot=1)
+    assert "pose_objects_1shot" in own
+    header = [line for line in own["pose_mean"]["md"].read_text().splitlines() if line.startswith("| method")][0]
+    main = [line for line in own["fewshot_main"]["md"].read_text().splitlines() if line.startswith("| method")][0]
+    assert "| 10 |" not in header and "10" in main
 
 
 # ----------------------------------------------------------------------------- figures

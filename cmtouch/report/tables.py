@@ -401,12 +401,22 @@ def comparison_markdown(comp: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_all(results: pd.DataFrame, out_dir: str | os.PathLike[str], shots: Sequence[int] = PAPER_SHOTS) -> dict[str, dict[str, Path]]:
+def write_all(results: pd.DataFrame, out_dir: str | os.PathLike[str], shots: Sequence[int] = PAPER_SHOTS,
+              pose_shots: Sequence[int] | None = None, pose_object_shot: int = 10) -> dict[str, dict[str, Path]]:
     """Writes every table whose experiment has results, plus the paper comparison.
+
+    Args:
+      results: tidy few-shot results.
+      out_dir: where the tables go.
+      shots: columns of the classification tables.
+      pose_shots: columns of the pose table (None: ``shots``); presets whose pose
+        experiment has fewer train episodes per pose than the others use it.
+      pose_object_shot: shot of the per-object pose table (the paper's 10).
 
     Returns:
       table name → kind → path.
     """
+    pose_shots = list(shots) if pose_shots is None else list(pose_shots)
     have = set(results["experiment"].unique())
     tables: list[Table] = []
     if "within" in have:
@@ -416,9 +426,9 @@ def write_all(results: pd.DataFrame, out_dir: str | os.PathLike[str], shots: Seq
     if "cross" in have:
         tables.append(supplement_table(results, 3, shots=shots))
     if "pose" in have:
-        tables += [pose_table(results, shots=shots), pose_object_table(results, 10)]
+        tables += [pose_table(results, shots=pose_shots), pose_object_table(results, pose_object_shot)]
     written = {t.name: write_table(t, out_dir) for t in tables}
-    comp = compare_with_paper(results, shots)
+    comp = compare_with_paper(results, sorted(set(shots) | set(pose_shots)))
     out = Path(out_dir)
     written["paper_comparison"] = {
         "csv": atomic_write_text(out / "paper_comparison.csv", comp.to_csv(index=False)),
