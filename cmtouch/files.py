@@ -77,6 +77,15 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def atomic_write_npz(path: str | os.PathLike[str], arrays: "dict[str, Any]") -> Path:
+    """Writes ``np.savez(**arrays)`` atomically; returns the path."""
+    import numpy as np
+
+    with atomic_writer(path) as f:
+        np.savez(f, **arrays)
+    return Path(path)
+
+
 def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> Path:
     """Writes indented JSON atomically; returns the path."""
     return atomic_write_text(path, json.dumps(obj, indent=1, sort_keys=True, default=str) + "\n")

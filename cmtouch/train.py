@@ -51,6 +51,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from cmtouch.files import atomic_write_bytes
 from cmtouch.models.decoder import PAPER_CHANNELS as DECODER_CHANNELS
 from cmtouch.models.runtime import flush_denormals
 from cmtouch.models.touch import PAPER_HIDDEN, TOUCH_KEYS, Normalizer, TouchEncoder, touch_input
@@ -395,12 +396,6 @@ def _pair_generator(seed: int, rank: int, step: int) -> torch.Generator:
 # Checkpoints and the loss curve.
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    from cmtouch.files import atomic_write_bytes
-
-    atomic_write_bytes(path, data)
-
-
 def _rng_state() -> dict[str, Any]:
     np_state = np.random.get_state()
     state: dict[str, Any] = {
@@ -458,7 +453,7 @@ def write_loss_csv(path: str | os.PathLike[str], history: Sequence[tuple[int, fl
     w.writerow(["step", "loss", "seconds"])
     for step, loss, sec in history:
         w.writerow([int(step), repr(float(loss)), f"{float(sec):.6f}"])
-    _atomic_write_bytes(Path(path), buf.getvalue().encode())
+    atomic_write_bytes(Path(path), buf.getvalue().encode())
 
 
 def read_loss_csv(path: str | os.PathLike[str]) -> list[tuple[int, float, float]]:
@@ -507,7 +502,7 @@ def plot_loss_curve(csv_path: str | os.PathLike[str], png_path: str | os.PathLik
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
-    _atomic_write_bytes(png, buf.getvalue())
+    atomic_write_bytes(png, buf.getvalue())
     return png
 
 
@@ -724,7 +719,7 @@ def pretrain(
             }
             buf = io.BytesIO()
             torch.save(state, buf)
-            _atomic_write_bytes(checkpoint_path(out, step), buf.getvalue())
+            atomic_write_bytes(checkpoint_path(out, step), buf.getvalue())
             write_loss_csv(out / "loss.csv", history)
             periodic = [(s, p) for s, p in list_checkpoints(out) if s != config.steps]
             for _, p in periodic[: max(0, len(periodic) - config.keep_checkpoints)]:

@@ -36,6 +36,7 @@ import numpy as np
 import pandas as pd
 
 from cmtouch.collect.policies import Policy, make_policy
+from cmtouch.files import atomic_write_npz, atomic_write_text
 from cmtouch.sim.env import KEY_POS, KEY_TOUCH, KEY_VEL, EnvConfig, TouchEnv
 from cmtouch.sim.hand import FINGERS, distal_geom
 
@@ -251,7 +252,7 @@ def generate_episodes(cfg: GenerationConfig, classes: Sequence[int], per_class: 
     cache = Path(cache_dir) / cfg.tag() if cache_dir is not None else None
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
-        (cache / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
+        atomic_write_text(cache / "config.json", json.dumps(dataclasses.asdict(cfg), indent=1))
         for c in classes:
             f = cache / f"class{int(c):03d}.npz"
             if f.is_file():
@@ -287,10 +288,7 @@ def generate_episodes(cfg: GenerationConfig, classes: Sequence[int], per_class: 
         x = np.concatenate([old["inputs"], np.stack([a for a, _ in new])]) if new else old["inputs"]
         k = np.concatenate([old["contacts"], np.stack([b for _, b in new])]) if new else old["contacts"]
         if cache is not None and new:
-            from cmtouch.files import atomic_writer
-
-            with atomic_writer(cache / f"class{c:03d}.npz") as fh:
-                np.savez(fh, inputs=x, contacts=k)
+            atomic_write_npz(cache / f"class{c:03d}.npz", {"inputs": x, "contacts": k})
         xs.append(x[:per_class])
         cs.append(k[:per_class])
         ys.append(np.full(per_class, c, np.int64))
@@ -499,7 +497,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     curve["frac_ge1"], curve["frac_ge3"] = float(np.mean(k >= 1)), float(np.mean(k >= 3))
     curve["generate_s"], curve["classify_s"] = round(t1 - t0, 1), round(t2 - t1, 1)
     curve["config"] = cfg.tag()
-    from cmtouch.files import atomic_write_text, save_figure
+    from cmtouch.files import save_figure
 
     stem = out / f"informativeness_{a.dataset}_{a.classifier}"
     atomic_write_text(stem.with_suffix(".csv"), curve.to_csv(index=False))

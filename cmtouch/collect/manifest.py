@@ -39,6 +39,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from cmtouch.collect import config as cfg
+from cmtouch.files import atomic_write_text
 
 MANIFEST_NAME = "manifest.json"
 FORMAT = "cmtouch-collection/1"
@@ -86,13 +87,6 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
         for chunk in iter(lambda: f.read(1 << 22), b""):
             h.update(chunk)
     return h.hexdigest()
-
-
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
-    """Writes a text file atomically (see :mod:`cmtouch.files`: temp, fsync, rename, fsync dir)."""
-    from cmtouch.files import atomic_write_text as write
-
-    write(path, text)
 
 
 @dataclasses.dataclass

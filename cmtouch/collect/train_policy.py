@@ -32,13 +32,12 @@ import torch
 
 from cmtouch.collect.mpo import OBS_DIM, MPOConfig, MPOLearner, NStepAccumulator, ReplayBuffer, encode_observation, save_actor
 from cmtouch.collect.policies import blind_observation
+from cmtouch.files import atomic_write_bytes
 from cmtouch.sim.env import EnvConfig, TouchEnv
 from cmtouch.sim.hand import NUM_ACTUATORS
 
 CURVE_FIELDS = ("episode", "env_steps", "return", "mean_contacts", "object_id", "wall_s", "q", "temperature", "policy_std")
 
-
-from cmtouch.files import atomic_write_bytes as _atomic_bytes  # noqa: E402
 
 
 def write_curve(rows: list[dict], csv_path: Path, png_path: Path | None = None) -> None:
@@ -47,7 +46,7 @@ def write_curve(rows: list[dict], csv_path: Path, png_path: Path | None = None) 
     writer = csv.DictWriter(buf, fieldnames=CURVE_FIELDS)
     writer.writeheader()
     writer.writerows(rows)
-    _atomic_bytes(csv_path, buf.getvalue().encode())
+    atomic_write_bytes(csv_path, buf.getvalue().encode())
     if png_path is None or not rows:
         return
     import matplotlib
@@ -70,7 +69,7 @@ def write_curve(rows: list[dict], csv_path: Path, png_path: Path | None = None) 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120)
     plt.close(fig)
-    _atomic_bytes(png_path, buf.getvalue())
+    atomic_write_bytes(png_path, buf.getvalue())
 
 
 def _rng_state_tensor(rng: np.random.Generator) -> dict:
@@ -100,8 +99,7 @@ def save_checkpoint(path: Path, learner: MPOLearner, replay: ReplayBuffer, rng: 
     }
     buf = io.BytesIO()
     torch.save(payload, buf)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def train(steps: int, seed: int, dataset: str, run_dir: Path, out_dir: Path, *, update_every: int = 2,
@@ -202,7 +200,7 @@ def train(steps: int, seed: int, dataset: str, run_dir: Path, out_dir: Path, *, 
     }
     save_actor(learner, out_dir / f"{stem}.pt", meta)
     write_curve(rows, out_dir / f"{stem}_curve.csv", out_dir / f"{stem}_curve.png")
-    _atomic_bytes(out_dir / f"{stem}.json", (json.dumps(meta, indent=2) + "\n").encode())
+    atomic_write_bytes(out_dir / f"{stem}.json", (json.dumps(meta, indent=2) + "\n").encode())
     return meta
 
 

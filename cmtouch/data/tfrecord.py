@@ -25,8 +25,6 @@ fine for tests and small files).
 
 from __future__ import annotations
 
-from cmtouch.files import fsync_dir
-
 import dataclasses
 import gzip
 import hashlib
@@ -41,6 +39,7 @@ import numpy as np
 
 from cmtouch.data import schema
 from cmtouch.data.schema import CorruptRecordError
+from cmtouch.files import fsync_dir
 
 __all__ = [
     "CRC32C_BACKEND",

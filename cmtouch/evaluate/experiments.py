@@ -43,9 +43,9 @@ import pandas as pd
 from torch import nn
 
 from cmtouch.data import splits
-from cmtouch.evaluate.features import atomic_write_bytes
 from cmtouch.evaluate.fewshot import FewShotConfig, fewshot_encoder, fewshot_frozen
 from cmtouch.evaluate.probes import knn, linear_probe
+from cmtouch.files import atomic_write_bytes
 
 SHOTS: tuple[int, ...] = (1, 3, 5, 10, 25, 50, 100)
 EXPERIMENTS: tuple[str, ...] = ("within", "unseen", "cross", "pose")

@@ -19,8 +19,6 @@ and files are written atomically (temp file + fsync + ``os.replace``).
 
 from __future__ import annotations
 
-from cmtouch.files import atomic_write_bytes  # noqa: F401  (used below, re-exported)
-
 import hashlib
 import os
 from collections.abc import Mapping
@@ -31,6 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from cmtouch.files import atomic_write_npz
 from cmtouch.models.touch import TOUCH_INPUT_DIM, TOUCH_KEYS, touch_input
 
 POOLINGS: tuple[str, ...] = ("last", "mean")
@@ -189,14 +188,6 @@ def data_fingerprint(inputs: np.ndarray, *extra: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def _save_npz_atomic(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
-    import io
-
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    atomic_write_bytes(path, buf.getvalue())
-
-
 def cache_path(cache_dir: str | os.PathLike[str], checkpoint_sha256: str, fingerprint: str, pooling: str) -> Path:
     """Where the features of (checkpoint, data, pooling) are cached."""
     if pooling not in POOLINGS:
@@ -251,7 +242,7 @@ def cached_features(
             raise ValueError(f"feature cache {path} has {feats.shape[0]} rows, data has {np.asarray(inputs).shape[0]}")
         return feats
     feats = extract_features(encoder, inputs, pooling=pooling, batch_size=batch_size, device=device)
-    _save_npz_atomic(
+    atomic_write_npz(
         path,
         {
             "features": feats,
