@@ -53,7 +53,7 @@ from torch import nn
 
 from cmtouch.files import atomic_write_bytes
 from cmtouch.models.decoder import PAPER_CHANNELS as DECODER_CHANNELS
-from cmtouch.models.runtime import flush_denormals
+from cmtouch.models.runtime import configure_cpu
 from cmtouch.models.touch import PAPER_HIDDEN, TOUCH_KEYS, Normalizer, TouchEncoder, touch_input
 from cmtouch.models.vision import PAPER_CHANNELS as VISION_CHANNELS
 from cmtouch.models.vision import VisionEncoder
@@ -654,9 +654,7 @@ def pretrain(
     dist_info = init_distributed(distributed, device.type)
     if device.type == "cuda":
         torch.cuda.set_device(device)
-    if config.num_threads > 0:
-        torch.set_num_threads(config.num_threads)
-    flush_denormals()
+    configure_cpu(config.num_threads)
     try:
         if episodes is None:
             if config.data_dir is None:

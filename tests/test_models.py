@@ -150,3 +150,18 @@ def test_flush_denormals_zeroes_denormal_floats():
     tiny = torch.tensor([1e-39], dtype=torch.float32)  # below float32's smallest normal (1.2e-38)
     assert float(tiny * 1.0) == 0.0
     assert float(torch.tensor([1e-30]) * 1.0) > 0.0  # normal floats are untouched
+
+
+def test_configure_cpu_pins_threads_and_flushes_denormals():
+    from cmtouch.models.runtime import configure_cpu
+
+    before = torch.get_num_threads()
+    try:
+        configure_cpu(1)
+        assert torch.get_num_threads() == 1
+        configure_cpu(0)  # 0 leaves the setting alone
+        assert torch.get_num_threads() == 1
+        if torch.set_flush_denormal(True):
+            assert float(torch.tensor([1e-39]) * 1.0) == 0.0
+    finally:
+        torch.set_num_threads(before)

@@ -409,13 +409,10 @@ def informativeness_curve(
     import torch
 
     from cmtouch.evaluate.fewshot import FewShotConfig, fewshot_encoder, fewshot_frozen
-    from cmtouch.models.runtime import flush_denormals
     from cmtouch.models.touch import Normalizer, TouchEncoder
 
     if classifier not in ("encoder", "raw"):
         raise ValueError(f"unknown classifier {classifier!r}; valid: encoder, raw")
-    torch.set_num_threads(1)  # the machine is shared: one thread avoids oversubscription stalls
-    flush_denormals()
     labels, index = np.asarray(data["labels"]), np.asarray(data["index"])
     classes = np.unique(labels)
     remap = {c: i for i, c in enumerate(classes)}
@@ -431,7 +428,7 @@ def informativeness_curve(
                              f"{per.min() + n_test}")
         for s in seeds:
             if classifier == "raw":
-                cfg = FewShotConfig(lr=lr, steps=raw_steps, val_fraction=0.0, batch_size=256)
+                cfg = FewShotConfig(lr=lr, steps=raw_steps, val_fraction=0.0, batch_size=256, num_threads=1)
                 res = fewshot_frozen(raw_features(x[tr]), y_all[tr], raw_features(x[test_idx]), y_all[test_idx],
                                      len(classes), config=cfg, seed=s)
             else:
@@ -439,7 +436,8 @@ def informativeness_curve(
                 with torch.no_grad():
                     xtr = norm(torch.from_numpy(x[tr])).numpy()
                     xte = norm(torch.from_numpy(x[test_idx])).numpy()
-                cfg = FewShotConfig(lr=lr, encoder_steps=encoder_steps, encoder_batch_size=32, val_fraction=0.0)
+                cfg = FewShotConfig(lr=lr, encoder_steps=encoder_steps, encoder_batch_size=32, val_fraction=0.0,
+                                    num_threads=1)  # one thread: no oversubscription stalls
                 res = fewshot_encoder(TouchEncoder, xtr, y_all[tr], xte, y_all[test_idx], len(classes),
                                       config=cfg, seed=s)
             rows.append({"shots": k, "seed": s, "accuracy": res.accuracy, "n_train": len(tr),

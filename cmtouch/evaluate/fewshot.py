@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from cmtouch.evaluate.features import extract_features, pool
-from cmtouch.models.runtime import flush_denormals
+from cmtouch.models.runtime import configure_cpu
 
 
 @dataclasses.dataclass(frozen=True)
@@ -283,9 +283,7 @@ def _run(
     global torch RNG, which is seeded here inside ``fork_rng``); ``x_fit`` is
     the training input used for its standardisation statistics.
     """
-    flush_denormals()
-    if config.num_threads > 0:
-        torch.set_num_threads(config.num_threads)
+    configure_cpu(config.num_threads)
     dev = torch.device(config.device)
     xt = torch.as_tensor(np.ascontiguousarray(train_x), dtype=torch.float32, device=dev)
     yt = torch.as_tensor(train_y, dtype=torch.long, device=dev)

@@ -19,3 +19,14 @@ def flush_denormals() -> bool:
       Whether the CPU supports it (``torch.set_flush_denormal``).
     """
     return bool(torch.set_flush_denormal(True))
+
+
+def configure_cpu(num_threads: int = 0) -> None:
+    """What every trainer does first: flush denormals and, if asked, pin torch's threads.
+
+    Args:
+      num_threads: ``torch.set_num_threads`` value (process-wide); 0 leaves torch's setting.
+    """
+    if num_threads > 0:
+        torch.set_num_threads(num_threads)
+    flush_denormals()
