@@ -361,16 +361,18 @@ def compare_policies(
 # ---------------------------------------------------------------------------
 
 def raw_features(inputs: np.ndarray) -> np.ndarray:
-    """The raw baseline's episode features: mean, max and last step of the inputs.
+    """The evaluation's raw baseline (mean and max over time) plus the last step.
 
     Args:
       inputs: [N, T, D].
 
     Returns:
-      float32 [N, 3 D].
+      float32 [N, 3 D]: mean, max, last.
     """
+    from cmtouch.evaluate.features import raw_features as baseline
+
     x = np.asarray(inputs, np.float32)
-    return np.concatenate([x.mean(1), x.max(1), x[:, -1]], axis=1)
+    return np.concatenate([baseline(x), x[:, -1]], axis=1)
 
 
 def split_train_test(labels: np.ndarray, index: np.ndarray, n_test: int) -> tuple[np.ndarray, np.ndarray]:
@@ -476,8 +478,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
-    n_all = 48 if a.dataset == "props" else 10
-    classes = list(range(n_all)) if a.classes == "all" else [int(c) for c in a.classes.split(",")]
+    from cmtouch.data import splits
+
+    classes = list(splits.object_set(a.dataset, "all")) if a.classes == "all" else [int(c) for c in a.classes.split(",")]
     shots = [int(s) for s in a.shots.split(",")]
     if max(shots) + a.test > a.per_class:
         p.error(f"--shots up to {max(shots)} need --per-class >= {max(shots) + a.test}")

@@ -153,7 +153,7 @@ def train(steps: int, seed: int, dataset: str, run_dir: Path, out_dir: Path, *, 
         obj = env.episode.object_id if env.episode else -1
         nstep = NStepAccumulator(config.n_step, config.gamma)
         obs = encode_observation(blind_observation(ts.observation))
-        ret, contacts = 0.0, 0.0
+        ret = 0.0  # reward = fingertips in contact, so the return is the contact count
         while not ts.last():
             act = learner.act(obs, rng, stochastic=True)
             ts = env.step(act)
@@ -164,14 +164,13 @@ def train(steps: int, seed: int, dataset: str, run_dir: Path, out_dir: Path, *, 
             nstep.push(obs, act.astype(np.float32), reward, next_obs, terminal=unstable, last=ts.last(), out=replay)
             obs = next_obs
             ret += reward
-            contacts += reward
             env_steps += 1
             if env_steps >= warmup and env_steps % update_every == 0:
                 stats = learner.update(replay.sample(config.batch_size, batch_rng))
         episode += 1
         wall = wall_before + time.perf_counter() - start
         rows.append({"episode": episode, "env_steps": env_steps, "return": ret,
-                     "mean_contacts": round(contacts / max(1, env.step_count), 4), "object_id": obj,
+                     "mean_contacts": round(ret / max(1, env.step_count), 4), "object_id": obj,
                      "wall_s": round(wall, 1), "q": round(stats["q"], 3),
                      "temperature": round(stats["temperature"], 4), "policy_std": round(stats["policy_std"], 4)})
         if episode % 10 == 0:
