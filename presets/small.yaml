@@ -26,13 +26,12 @@ stages:
   - notebook: 03_few_shot.ipynb
     foreach: {experiment: [within, unseen, cross]}
     needs: ["02_pretraining-*"]
-    parameters: {shots: [1, 5, 20], seeds: 3, steps: 300, lr: 0.001, batch_size: 64, encoder_steps: 100,
-                 encoder_batch_size: 16, probes: false, finetune: false, num_threads: 1}
+    parameters: &fewshot {shots: [1, 5, 20], seeds: 3, steps: 300, lr: 0.001, batch_size: 64, encoder_steps: 100,
+                          encoder_batch_size: 16, probes: false, finetune: false, num_threads: 1}
   - name: 03_few_shot-pose
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*"]
-    parameters: {experiment: pose, shots: [1, 2], seeds: 3, steps: 300, lr: 0.001, batch_size: 64,
-                 encoder_steps: 100, encoder_batch_size: 16, probes: false, finetune: false, num_threads: 1}
+    parameters: {<<: *fewshot, experiment: pose, shots: [1, 2]}
   - notebook: 04_tables.ipynb
     needs: ["03_few_shot-*"]
     parameters: {shots: [1, 5, 20], pose_shots: [1, 2], pose_object_shot: 2}
