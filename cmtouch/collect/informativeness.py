@@ -37,7 +37,8 @@ import pandas as pd
 
 from cmtouch.collect.policies import Policy, make_policy
 from cmtouch.files import atomic_write_npz, atomic_write_text
-from cmtouch.sim.env import KEY_POS, KEY_TOUCH, KEY_VEL, EnvConfig, TouchEnv
+from cmtouch.models.touch import TOUCH_KEYS, touch_input
+from cmtouch.sim.env import EnvConfig, TouchEnv
 from cmtouch.sim.hand import FINGERS, distal_geom
 
 COVERAGE_RADIUS = 0.003
@@ -160,15 +161,18 @@ def run_policy_episode(env: TouchEnv, policy: Policy, class_id: int, index: int,
     env_seed, pol_seed = episode_seeds(seed, class_id, index)
     ts = env.reset_to(env_seed, class_id)
     policy.reset(pol_seed)
-    rows, contacts, points = [], [], []
+    seen: dict[str, list[np.ndarray]] = {k: [] for k in TOUCH_KEYS}
+    contacts, points = [], []
     while not ts.last():
         o = ts.observation
-        rows.append(np.concatenate([o[KEY_POS], o[KEY_VEL], o[KEY_TOUCH]]))
+        for k in TOUCH_KEYS:
+            seen[k].append(o[k])
         ts = env.step(policy(ts))
         contacts.append(ts.observation["contacts"])
         if contact_points:
             points.append(fingertip_contact_points(env))
-    out = {"inputs": np.asarray(rows, np.float32), "contacts": np.asarray(contacts, bool)}
+    inputs = touch_input({k: np.stack(v) for k, v in seen.items()})
+    out = {"inputs": inputs, "contacts": np.asarray(contacts, bool)}
     if contact_points:
         out["points"] = np.concatenate(points) if points else np.zeros((0, 3))
     return out
