@@ -145,6 +145,12 @@ def masked_crc32c(data: bytes | bytearray | memoryview) -> int:
     return (((crc >> 15) | (crc << 17)) + _MASK_DELTA) & 0xFFFFFFFF
 
 
+def _frame_parts(data: bytes) -> tuple[bytes, bytes, bytes, bytes]:
+    # length, its CRC, the payload, its CRC: kept apart so a writer streams them without a copy.
+    length = struct.pack("<Q", len(data))
+    return length, _CRC.pack(masked_crc32c(length)), data, _CRC.pack(masked_crc32c(data))
+
+
 def frame_record(data: bytes) -> bytes:
     """One record framed as TFRecord bytes (length, CRCs, data).
 
@@ -154,8 +160,7 @@ def frame_record(data: bytes) -> bytes:
     Returns:
       The bytes to append to a TFRecord file.
     """
-    length = struct.pack("<Q", len(data))
-    return length + _CRC.pack(masked_crc32c(length)) + data + _CRC.pack(masked_crc32c(data))
+    return b"".join(_frame_parts(data))
 
 
 # --------------------------------------------------------------------------
@@ -196,9 +201,7 @@ class RecordWriter:
         """
         if self._file is None:
             raise ValueError(f"writer for {self.path!r} is closed")
-        data = bytes(data)
-        length = struct.pack("<Q", len(data))
-        for chunk in (length, _CRC.pack(masked_crc32c(length)), data, _CRC.pack(masked_crc32c(data))):
+        for chunk in _frame_parts(bytes(data)):
             self._file.write(chunk)
             self._hash.update(chunk)
         self.count += 1
