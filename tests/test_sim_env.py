@@ -109,6 +109,40 @@ def test_camera_sees_the_object():
     assert (np.abs(with_obj - without).max(-1) > 30).sum() > 20  # pixels of the object
 
 
+def _pixel(physics, point):
+    """(column, row) of a world point in the 64×64 camera image, or None behind the camera."""
+    from cmtouch.sim.scene import CAMERA
+
+    cam = physics.model.camera(CAMERA).id
+    rel = physics.data.cam_xmat[cam].reshape(3, 3).T @ (np.asarray(point) - physics.data.cam_xpos[cam])
+    if rel[2] >= 0:  # MuJoCo cameras look along their −z
+        return None
+    f = 32 / np.tan(np.deg2rad(physics.model.cam_fovy[cam]) / 2)
+    return 32 + f * rel[0] / -rel[2], 32 - f * rel[1] / -rel[2]
+
+
+@pytest.mark.parametrize("object_id", range(10))
+def test_camera_sees_the_fingertips_and_the_touched_top_of_every_ycb_object(object_id):
+    """The touched region — every fingertip and the object's top — is inside the image.
+
+    Aiming at the object frame's origin (the base) put the hand above the image for the tall
+    objects (bleach, cracker box, mustard, pitcher, sugar box).
+    """
+    from cmtouch.sim.hand import FINGERS, distal_geom
+    from cmtouch.sim.scene import OBJECT_BODY
+
+    env = TouchEnv(EnvConfig(dataset="ycb", objects=(object_id,), episode_steps=1, render=False), seed=0)
+    for pose in (0, 7, 30, 59):
+        env.reset_to(pose, object_id=object_id, pose_id=pose)
+        m, d = env.physics.model, env.physics.data
+        points = [d.geom_xpos[m.geom(distal_geom(f)).id] for f in FINGERS]
+        top = d.xpos[m.body(OBJECT_BODY).id].copy()
+        top[2] = 0.0  # the environment puts every object's top at z ≈ 0
+        for p in [*points, top]:
+            px = _pixel(env.physics, p)
+            assert px is not None and 0 <= px[0] <= 64 and 0 <= px[1] <= 64, (pose, p, px)
+
+
 def test_instability_is_raised_or_flagged():
     env = TouchEnv(EnvConfig(objects=(0,), episode_steps=10, render=False), seed=0)
     env.reset()

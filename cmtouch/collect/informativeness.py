@@ -476,7 +476,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--encoder-steps", type=int, default=600)
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--policy", default="mpo")
-    p.add_argument("--policy-kwargs", default="{}")
+    p.add_argument("--policy-kwargs", default="{}", help="JSON of the policy's keyword arguments")
+    p.add_argument("--env-kwargs", default="{}", help="JSON of extra EnvConfig fields, e.g. '{\"position_jitter\": 0.004}'")
     p.add_argument("--episode-steps", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1)
@@ -490,8 +491,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error(f"--shots up to {max(shots)} need --per-class >= {max(shots) + a.test}")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = GenerationConfig(policy=a.policy, policy_kwargs=a.policy_kwargs, dataset=a.dataset,
-                           episode_steps=a.episode_steps, seed=a.seed)
+    cfg = GenerationConfig(policy=a.policy, policy_kwargs=a.policy_kwargs, env_kwargs=a.env_kwargs,
+                           dataset=a.dataset, episode_steps=a.episode_steps, seed=a.seed)
     t0 = time.time()
     data = generate_episodes(cfg, classes, a.per_class, workers=a.workers, cache_dir=out / "cache")
     t1 = time.time()

@@ -553,12 +553,20 @@ def load_actor(path: str | Path) -> tuple[GaussianActor, dict]:
     return actor, dict(payload.get("meta", {}))
 
 
+#: The collector's noise scale: σ × 0.1. Measured in docs/informativeness.md
+#: (48 props, raw classifier, 30 episodes a class, 8/4 mm placement jitter):
+#: the trained policy's own noise (1) → 30.8 %, 0.25 → 50.8 %, 0.1 → 60.8 %;
+#: with the collector's 2/1 mm placement (EnvConfig), 0.1 → 84.6 %.
+COLLECTION_STD_SCALE = 0.1
+
+
 class MPOPolicy(Policy):
     """The trained MPO agent as a collection policy (stochastic, blind).
 
-    Each step samples ``μ + σ ⊙ ξ`` with ξ from the policy's per-episode
+    Each step samples ``μ + s·σ ⊙ ξ`` with ξ from the policy's per-episode
     generator (:meth:`Policy.reset`), so an episode is a pure function of its
-    seed. ``std_scale`` scales σ (1 = the trained policy; 0 = its mean).
+    seed. ``s = std_scale``: 1 = the trained policy's own exploration noise,
+    0 = its mean, default :data:`COLLECTION_STD_SCALE`.
 
     Args:
       weights: path of the actor weights (default: the committed ones).
@@ -568,7 +576,8 @@ class MPOPolicy(Policy):
 
     name = "mpo"
 
-    def __init__(self, weights: str | Path | None = None, std_scale: float = 1.0, max_velocity: float = 2.0):
+    def __init__(self, weights: str | Path | None = None, std_scale: float = COLLECTION_STD_SCALE,
+                 max_velocity: float = 2.0):
         super().__init__(max_velocity)
         if std_scale < 0:
             raise ValueError(f"std_scale must be ≥ 0, got {std_scale}")

@@ -36,6 +36,12 @@ from cmtouch.files import atomic_write_bytes
 from cmtouch.sim.env import EnvConfig, TouchEnv
 from cmtouch.sim.hand import NUM_ACTUATORS
 
+#: The object placement the agent trains under: wider than the collector's
+#: default (EnvConfig), so the policy has seen more than it collects on, and
+#: pinned here so that retraining reproduces the committed weights bit for bit
+#: whatever the collection default becomes.
+TRAINING_PLACEMENT = {"position_jitter": 0.008, "height_jitter": 0.004}
+
 CURVE_FIELDS = ("episode", "env_steps", "return", "mean_contacts", "object_id", "wall_s", "q", "temperature", "policy_std")
 
 
@@ -127,7 +133,8 @@ def train(steps: int, seed: int, dataset: str, run_dir: Path, out_dir: Path, *, 
       The provenance dict written to JSON.
     """
     torch.set_num_threads(1)
-    env = TouchEnv(EnvConfig(dataset=dataset, episode_steps=episode_steps, render=False, on_instability="flag"), seed)
+    env = TouchEnv(EnvConfig(dataset=dataset, episode_steps=episode_steps, render=False, on_instability="flag",
+                             **TRAINING_PLACEMENT), seed)
     learner = MPOLearner(OBS_DIM, NUM_ACTUATORS, config, seed=seed)
     replay = ReplayBuffer(replay_size, OBS_DIM, NUM_ACTUATORS)
     rng = np.random.default_rng(seed)

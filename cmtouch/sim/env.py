@@ -68,7 +68,12 @@ class EnvConfig:
       image_size: camera image side in pixels (paper: 64).
       max_velocity: bound of each action component (rad/s).
       position_jitter: half-width (m) of the uniform x/y jitter of the object.
+        Default 2 mm; the MPO agent trained under 8 mm (``train_policy``).
       height_jitter: half-width (m) of the uniform jitter of the object's top.
+        Default 1 mm (trained under 4 mm). Measured (docs/informativeness.md,
+        48 props, 30 episodes a class): 8/4 mm → 60.8 %, 2/1 mm → 84.6 % —
+        a 4 mm shift of the top is most of a size step (5 mm), so wide jitter
+        made neighbouring sizes indistinguishable.
       yaw_range: half-width (rad) of the uniform yaw of props about the
         vertical (YCB objects keep their pose's orientation exactly).
       on_instability: ``"raise"`` (:class:`SimulationUnstableError`) or
@@ -82,8 +87,8 @@ class EnvConfig:
     render: bool = True
     image_size: int = IMAGE_SIZE
     max_velocity: float = 2.0
-    position_jitter: float = 0.008
-    height_jitter: float = 0.004
+    position_jitter: float = 0.002
+    height_jitter: float = 0.001
     yaw_range: float = np.pi
     on_instability: str = "raise"
 

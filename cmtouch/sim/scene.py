@@ -11,8 +11,8 @@ turns that frame per episode by editing the model's ``body_pos`` and
 World layout: the object's top sits at about z = 0 under the fingers'
 workspace (the object frame is lowered by the object's height); the hand
 hangs palm down above it with the fingers pointing along +x; the camera
-looks at the object from the side (−y), at the object's height, so the
-fingers close around the object in view instead of in front of it (a
+looks from the side (−y) at the object's top, where the fingers touch it
+(:data:`CAMERA_TARGET`), so the fingers close around the object in view instead of in front of it (a
 front-left view from above was occluded by the flexing hand after ~1 s).
 """
 
@@ -34,8 +34,14 @@ SUBSTEPS = 16
 TIMESTEP = 1.0 / CONTROL_HZ / SUBSTEPS
 OBJECT_BODY = "object"
 CAMERA = "camera"
-#: Camera position (m, world frame); it tracks the object body.
-CAMERA_POS = (0.0, -0.24, 0.01)
+#: Camera position (m, world frame).
+CAMERA_POS = (0.02, -0.24, 0.01)
+#: The point the camera looks at (m, world frame): where the fingers meet the
+#: object's top, which sits at z ≈ 0 for every object and pose. Aiming at the
+#: object frame's origin (its base) put the hand out of view above tall YCB
+#: objects (bleach, cracker box, mustard, pitcher, sugar box).
+CAMERA_TARGET = (0.02, 0.0, -0.02)
+CAMERA_TARGET_BODY = "camera_target"
 IMAGE_SIZE = 64
 
 
@@ -131,11 +137,13 @@ def build_scene(key: str | None, mount: HandMount = HandMount()) -> Scene:
     floor.contype = floor.conaffinity = 0
     body = world.add_body()
     body.name = OBJECT_BODY
+    target = world.add_body()  # static, empty: only the camera's aim point
+    target.name, target.pos = CAMERA_TARGET_BODY, CAMERA_TARGET
     cam = world.add_camera()
     cam.name = CAMERA
     cam.pos = CAMERA_POS
     cam.mode = mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY
-    cam.targetbody = OBJECT_BODY
+    cam.targetbody = CAMERA_TARGET_BODY
     cam.fovy = 45.0
     dataset, class_id, height = "none", -1, 0.0
     if key is not None:
