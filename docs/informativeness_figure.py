@@ -22,7 +22,7 @@ CURVES = (
     ("props48/informativeness_props_raw.csv", "first default (σ, ±8/±4 mm), raw", "s:"),
     ("props48_std0.25/informativeness_props_raw.csv", "0.25 σ, ±8/±4 mm, raw", "^--"),
     ("exp/C_s01_j2/informativeness_props_raw.csv", "default (0.1 σ, ±2/±1 mm), raw", "o-"),
-    ("exp/C_s01_j2/informativeness_props_encoder.csv", "default, touch encoder + MLP", "D-"),
+    ("exp/C_s01_j2/informativeness_props_encoder.csv", "default, touch encoder + MLP (3 000 steps)", "D-"),
 )
 PAPER = {1: 0.181, 100: 0.886}  # the paper's props few-shot table (its pretrained features)
 
