@@ -474,6 +474,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--shots", default="1,10,100", help="training episodes per class, comma-separated")
     p.add_argument("--classifier", default="encoder", choices=("encoder", "raw"))
     p.add_argument("--encoder-steps", type=int, default=600)
+    p.add_argument("--time-stride", type=int, default=1, help="encoder classifier: keep every k-th step (1 = all)")
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--policy", default="mpo")
     p.add_argument("--policy-kwargs", default="{}", help="JSON of the policy's keyword arguments")
@@ -497,7 +498,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     data = generate_episodes(cfg, classes, a.per_class, workers=a.workers, cache_dir=out / "cache")
     t1 = time.time()
     curve = informativeness_curve(data, shots=shots, n_test=a.test, classifier=a.classifier,
-                                  seeds=range(a.seeds), encoder_steps=a.encoder_steps)
+                                  seeds=range(a.seeds), encoder_steps=a.encoder_steps,
+                                  time_stride=a.time_stride)
     t2 = time.time()
     k = data["contacts"].sum(-1)
     curve["frac_ge1"], curve["frac_ge3"] = float(np.mean(k >= 1)), float(np.mean(k >= 3))
