@@ -5,6 +5,9 @@ A file is written to a temporary name in its own directory
 crash), flushed and fsynced, renamed over the final name, and the directory
 is fsynced: no reader (and no resumed job) ever sees a partial file under its
 final name, and a completed rename survives a power cut.
+A writer killed mid-write (SIGKILL, OOM) leaves its temporary behind;
+:func:`remove_stale_temps` removes such leftovers (every atomic write does
+it for its own file name).
 """
 
 from __future__ import annotations
@@ -13,7 +16,9 @@ import contextlib
 import io
 import json
 import os
+import re
 import secrets
+import time
 from pathlib import Path
 from typing import Any, BinaryIO, Iterator
 
@@ -22,6 +27,72 @@ def temp_name(path: str | os.PathLike[str]) -> Path:
     """The temporary name :func:`atomic_writer` writes ``path`` under."""
     path = Path(path)
     return path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+
+
+#: ``.<name>.tmp-<pid>-<hex>``: the temporary names of :func:`temp_name` (and ``RecordWriter``).
+TEMP_RE = re.compile(r"^\.(?P<name>.+)\.tmp-(?P<pid>\d+)-[0-9a-f]+$")
+#: Temporaries younger than this are never removed (a writer on another host of a shared file system).
+STALE_TEMP_MIN_AGE = 60.0
+#: Temporaries older than this are removed even when their pid is alive (pid reuse).
+STALE_TEMP_MAX_AGE = 24 * 3600.0
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True  # Someone else's process (or an impossible pid: keep, the age rule decides).
+    return True
+
+
+def remove_stale_temps(directory: str | os.PathLike[str], name: str | None = None, *,
+                       min_age: float = STALE_TEMP_MIN_AGE, max_age: float = STALE_TEMP_MAX_AGE) -> list[Path]:
+    """Removes temporaries left in ``directory`` by interrupted atomic writes.
+
+    A temporary (``.<name>.tmp-<pid>-<hex>``, see :func:`temp_name`) is stale
+    when it is at least ``min_age`` seconds old and its writer's pid is not a
+    live process here, or when it is older than ``max_age`` whatever the pid.
+    A live writer's file (this process included) is never touched; a killed
+    one's (SIGKILL, OOM, power cut) is removed on the next write of the same
+    name, or by a stage calling this on its output directory.
+
+    Args:
+      directory: the directory (missing: nothing to do).
+      name: only the temporaries of this final file name (None: all).
+      min_age: seconds; younger temporaries are kept.
+      max_age: seconds; older temporaries are removed even with a live pid.
+
+    Returns:
+      The removed paths.
+    """
+    removed: list[Path] = []
+    now = time.time()
+    try:
+        entries = list(os.scandir(directory))
+    except (FileNotFoundError, NotADirectoryError):
+        return removed
+    for entry in entries:
+        m = TEMP_RE.match(entry.name)
+        if m is None or (name is not None and m["name"] != name):
+            continue
+        try:
+            if not entry.is_file(follow_symlinks=False):
+                continue
+            age = now - entry.stat(follow_symlinks=False).st_mtime
+        except FileNotFoundError:
+            continue
+        if age < min_age or (age <= max_age and _pid_alive(int(m["pid"]))):
+            continue
+        try:
+            os.unlink(entry.path)
+        except FileNotFoundError:
+            continue
+        removed.append(Path(entry.path))
+    return removed
 
 
 def fsync_dir(directory: str | os.PathLike[str]) -> None:
@@ -48,9 +119,12 @@ def atomic_writer(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
             torch.save(state, f)
 
     On an exception the temporary file is removed and ``path`` is untouched.
+    Stale temporaries of ``path`` from killed writers are removed first
+    (:func:`remove_stale_temps`).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(path.parent, path.name)  # a killed earlier write of this file
     tmp = temp_name(path)
     try:
         with open(tmp, "xb") as f:  # created with the usual (umask) permissions
@@ -91,25 +165,43 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=1, sort_keys=True, default=str) + "\n")
 
 
-def save_figure(fig, stem: str | os.PathLike[str], dpi: int = 150, close: bool = True) -> list[Path]:
-    """Saves a matplotlib figure as ``<stem>.png`` and ``<stem>.pdf``, atomically.
+def save_figure(fig, stem: str | os.PathLike[str], dpi: int = 150, close: bool = True,
+                show: bool | None = None) -> list[Path]:
+    """Saves a matplotlib figure as ``<stem>.png`` and ``<stem>.pdf``, atomically, and shows it in a notebook.
+
+    Inside a Jupyter kernel (JupyterLab or papermill) the saved PNG is also
+    displayed inline, so every figure a notebook saves is in the notebook (and
+    in its executed copy); elsewhere nothing is displayed. A displayed figure
+    is detached from pyplot, so a ``plt.show()`` after this call does not show
+    it a second time (the ``Figure`` object stays usable).
 
     Args:
       fig: the figure.
       stem: path without extension.
       dpi: PNG resolution.
       close: close the figure afterwards (frees memory in long notebooks).
+      show: display it inline; None: inside a kernel, unless turned off by
+        :func:`cmtouch.display.figure_display` or ``$CMTOUCH_SHOW_FIGURES=0``.
 
     Returns:
       The two paths.
     """
+    from cmtouch import display as _display
+
     stem = Path(stem)
     paths = []
+    png = b""
     for fmt in ("png", "pdf"):
         buf = io.BytesIO()
         fig.savefig(buf, format=fmt, dpi=dpi, bbox_inches="tight")
+        if fmt == "png":
+            png = buf.getvalue()
         paths.append(atomic_write_bytes(stem.with_name(f"{stem.name}.{fmt}"), buf.getvalue()))
-    if close:
+    _display.setup()  # a notebook that imports only cmtouch.files still gets its bars and pictures
+    shown = (_display.showing_figures() if show is None else show) and _display.kernel() is not None
+    if shown:
+        _display.show_png(png, dpi=dpi)
+    if close or shown:
         import matplotlib.pyplot as plt
 
         plt.close(fig)

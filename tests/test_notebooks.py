@@ -1,11 +1,13 @@
 """Notebooks: committed without outputs, parameterised; the smoke pipeline runs end to end."""
 
 import json
+import re
 from pathlib import Path
 
 import pytest
 
 from cmtouch import pipeline
+from cmtouch.report.notebook_record import image_outputs, output_problems
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
@@ -19,6 +21,22 @@ def test_notebook_is_committed_without_outputs_and_has_parameters(path):
             assert cell.get("execution_count") is None, f"{path.name}: a code cell has an execution count"
     assert pipeline.notebook_parameters(path), f"{path.name}: no parameters cell"
     assert nb["metadata"]["kernelspec"]["name"] == "cmtouch"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_notebook_says_how_to_use_it_and_resolves_paths_from_the_repo(path):
+    cells = json.loads(path.read_text())["cells"]
+    first = "".join(cells[0]["source"]).lower()
+    assert cells[0]["cell_type"] == "markdown"
+    for what in ("needs first", "defaults", "2 cores"):
+        assert what in first, f"{path.name}: the first cell does not say {what!r}"
+    assert "writes" in first or "outputs" in first, f"{path.name}: the first cell does not say where outputs go"
+    code = "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "code")
+    # Paths come from cmtouch.paths, never from the kernel's working directory (notebooks/ in JupyterLab).
+    assert "cmtouch.paths" in code, f"{path.name}: does not use cmtouch.paths"
+    bare = re.findall(r"Path\((?:\"[^/\"]|'[^/']|out_dir\)|artifacts_dir\))", code)
+    assert not bare, f"{path.name}: a path relative to the working directory: {bare}"
+    assert "os.getcwd" not in code and "Path.cwd" not in code
 
 
 def test_every_preset_is_valid():
@@ -72,6 +90,11 @@ def test_smoke_pipeline_end_to_end_cache_and_partial_rerun(tmp_path, monkeypatch
     assert all(f"| C{i} " in findings for i in range(1, 8))
     for stage in stages:
         assert (runs / f"{stage}.ipynb").is_file()
+        # A readable record: every executed notebook shows its pictures, logs stay short, no warnings.
+        nb = json.loads((runs / f"{stage}.ipynb").read_text())
+        if not stage.startswith("01_official"):
+            assert image_outputs(nb), f"{stage}: the executed notebook holds no image"
+        assert output_problems(nb, max_streams=20) == [], (stage, output_problems(nb, max_streams=20))
     # Nothing changed: every stage is skipped without starting a kernel.
     assert pipeline.run("smoke", runs, figures, artifacts_dir=artifacts) == []
     # One objective's parameters change: only it and what reads its checkpoints rerun.

@@ -6,15 +6,19 @@ from typing import Sequence
 
 import matplotlib
 
-matplotlib.use("Agg", force=False)
+from cmtouch import display as _display
+
+if _display.kernel() is None:  # scripts and workers render off-screen; a notebook keeps its inline backend
+    matplotlib.use("Agg", force=False)
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from tqdm.auto import tqdm  # noqa: E402
 
 from cmtouch.sim.env import HandPhysics  # noqa: E402
 from cmtouch.sim.hand import FINGERS  # noqa: E402
 from cmtouch.sim.scene import build_scene, object_top, parse_key  # noqa: E402
 from cmtouch.files import save_figure  # noqa: E402,F401  (re-exported for notebooks)
+
+_display.setup()
 
 UPRIGHT_POSE = 27  # YCB pose id of rotation 0°, tilt 0°
 
@@ -47,6 +51,8 @@ def render_object(key: str, size: int = 160, pose_id: int | None = None) -> np.n
 
 def gallery(keys: Sequence[str], titles: Sequence[str] | None = None, size: int = 160, cols: int = 8) -> plt.Figure:
     """A grid of objects under the hand, one render per key (with progress bar)."""
+    from tqdm.auto import tqdm  # at call time: the bar cmtouch.display chose for this kernel
+
     rows = int(np.ceil(len(keys) / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(cols * 1.6, rows * 1.75), squeeze=False)
     for ax in axes.flat:
