@@ -17,7 +17,7 @@ export MUJOCO_GL ?= egl
 export CMTOUCH_CACHE ?= $(CURDIR)/.cache
 $(shell mkdir -p .jupyter/data .jupyter/runtime .jupyter/config .jupyter/ipython .jupyter/mpl)
 
-.PHONY: install test test-fast reproduce lab lock bench policy clean
+.PHONY: install test test-fast reproduce lab lab-check record lock bench policy clean
 
 install: $(STAMP)
 
@@ -36,11 +36,22 @@ test: install
 test-fast: install
 	$(PY) -m pytest -m "not slow"
 
+# DRY_RUN=1: list each stage as cached or 'would run: <why>' without starting a kernel.
 reproduce: install
-	$(PY) -m cmtouch.pipeline --preset $(PRESET)
+	$(PY) -m cmtouch.pipeline --preset '$(PRESET)'$(if $(filter 1 yes true,$(DRY_RUN)), --dry-run)
 
+# JupyterLab on notebooks/ (the kernel runs there; the notebooks resolve every path against the repo root).
 lab: install
 	$(VENV)/bin/jupyter lab --notebook-dir=notebooks
+
+# The notebooks as a person sees them: JupyterLab serves an executed notebook,
+# headless Chromium renders it, every image must be there (needs `chromium`).
+lab-check: install
+	CMTOUCH_REQUIRE_CHROMIUM=1 $(PY) -m pytest -q tests/test_lab_browser.py
+
+# Copy runs/$(PRESET)/*.ipynb (executed) into figures/$(PRESET)/notebooks/, the committed record.
+record: install
+	$(PY) -m cmtouch.report.notebook_record --preset $(PRESET)
 
 bench: install
 	$(PY) benchmarks/sim_throughput.py

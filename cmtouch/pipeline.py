@@ -8,18 +8,37 @@ A stage may expand over a list (``foreach: {objective: [l3, cmc]}`` → one
 run per value, named ``02_pretraining-{objective}``) and may depend on
 earlier stages (``needs: ["01_collection-*"]``, glob patterns).
 
-Stages are cached by content: a stage's key is the sha256 of its notebook,
-its parameters, the package version and the keys of the stages it needs; a
-stage whose key matches its record in ``runs/<preset>/.stages/`` and whose
-executed notebook exists is skipped without starting a kernel. So a second
-run with nothing changed starts no kernel; an interrupted run resumes at
-the first stage without a matching record (and the stages themselves resume:
-collection and pretraining continue from what is on disk); changing one
-objective's parameters reruns that objective's pretraining and the stages
-that need it, nothing else.
+Presets are validated before anything runs, and every problem is one line
+naming the file, the stage and the key: the schema (``stages`` a list of
+mappings, ``foreach`` a mapping of non-empty lists, ``needs`` names or
+patterns), parameter values typed against the notebook's defaults
+(``steps: "ten"`` for ``steps = 200`` is refused; a ``None`` default takes
+anything), and paths confined to the repository: a preset is a plain name
+in ``presets/``, a notebook a file of ``notebooks/``, a stage name a plain
+file name under ``runs/<preset>/``.
+
+Stages are cached by content: a stage's key is the sha256 of its
+components: the notebook's bytes, its parameters, the library's source
+(:func:`cmtouch.source.library_digest`: every file of the ``cmtouch``
+package, ``requirements.lock``, ``pyproject.toml``, ``policies/``), and the
+keys of the stages it needs. A stage whose key matches its record in
+``runs/<preset>/.stages/`` and whose executed notebook exists is skipped
+without starting a kernel. So a second run with nothing changed starts no
+kernel; an interrupted run resumes at the first stage without a matching
+record (and the stages themselves resume: collection and pretraining
+continue from what is on disk); changing one objective's parameters reruns
+that objective's pretraining and the stages that need it, nothing else;
+editing the library reruns every stage (each resumes what it can).
+
+Each record stores the component hashes (and the library's per-file
+hashes), so ``--dry-run`` (``make reproduce DRY_RUN=1``) lists every stage
+as ``cached`` or ``would run: <why>`` (never run, notebook / parameters /
+library (naming the files) / upstream changed, executed notebook missing)
+without starting a kernel.
 
 Every notebook that declares them receives ``preset``, ``artifacts_dir``
-(``artifacts/<preset>``) and ``out_dir`` (``figures/<preset>``).
+(``artifacts/<preset>``) and ``out_dir`` (``figures/<preset>``); a preset
+may not set them.
 """
 
 from __future__ import annotations
@@ -30,20 +49,31 @@ import fnmatch
 import hashlib
 import itertools
 import json
+import re
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import yaml
 
-import cmtouch
-from cmtouch.files import atomic_write_json
+from cmtouch.files import atomic_write_json, remove_stale_temps
+from cmtouch.source import changed_files, library_digest, library_files
 
 ROOT = Path(__file__).resolve().parent.parent
 PRESETS = ROOT / "presets"
 NOTEBOOKS = ROOT / "notebooks"
 KERNEL = "cmtouch"
+#: Parameters the pipeline passes itself (a preset setting one is an error).
+INJECTED = ("preset", "artifacts_dir", "out_dir")
+#: Version of the record / key layout (a record of another version is rerun).
+KEY_FORMAT = 2
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_+=-]*(\.[A-Za-z0-9_+=-]+)*$")
+_PRESET_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
+_NOTEBOOK_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*\.ipynb$")
+_STAGE_KEYS = ("notebook", "name", "parameters", "foreach", "needs")
 
 
 class PipelineError(RuntimeError):
@@ -58,6 +88,7 @@ class Stage:
       name: the executed notebook's name under ``runs/<preset>/``.
       notebook: the source notebook (file name under ``notebooks/``).
       parameters: papermill parameters (``out_dir`` is added).
+      needs: names of the earlier stages it depends on.
     """
 
     name: str
@@ -66,72 +97,250 @@ class Stage:
     needs: tuple[str, ...] = ()
 
 
+@dataclass
+class StagePlan:
+    """What :func:`plan` decided for one stage.
+
+    Attributes:
+      stage: the stage, with the injected parameters.
+      key: its content key.
+      components: the key's parts (``notebook``, ``parameters``, ``library``
+        hashes, ``upstream`` name → key, ``preset``, ``format``).
+      cached: its record matches and its executed notebook exists.
+      reasons: why it would run (empty when cached).
+      out: the executed notebook's path.
+      record: the stage record's path.
+      library_files: the library's per-file hashes (shared by the plans of one call).
+    """
+
+    stage: Stage
+    key: str
+    components: dict[str, Any]
+    cached: bool
+    reasons: list[str]
+    out: Path
+    record: Path
+    library_files: dict[str, str] = field(default_factory=dict, repr=False)
+
+    @property
+    def status(self) -> str:
+        return "cached" if self.cached else "would run: " + "; ".join(self.reasons)
+
+
 def available_presets() -> list[str]:
     """Names of the presets in ``presets/``."""
     return sorted(p.stem for p in PRESETS.glob("*.yaml"))
 
 
+class _Any:
+    """A default that is not a literal (any value accepted)."""
+
+
+def _parameter_cell(path: Path) -> ast.Module:
+    try:
+        nb = json.loads(path.read_text())
+        cells = nb["cells"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise PipelineError(f"{path}: not a readable notebook ({err})") from err
+    for cell in cells:
+        if "parameters" in cell.get("metadata", {}).get("tags", []):
+            source = cell["source"] if isinstance(cell["source"], str) else "".join(cell["source"])
+            try:
+                return ast.parse(source)
+            except SyntaxError as err:
+                raise PipelineError(f"{path}: the parameters cell is not valid Python ({err})") from err
+    raise PipelineError(f"{path} has no cell tagged 'parameters'")
+
+
+def notebook_defaults(path: Path) -> dict[str, Any]:
+    """Name → default value of a notebook's ``parameters``-tagged cell (non-literals: any type)."""
+    out: dict[str, Any] = {}
+    for node in _parameter_cell(path).body:
+        if isinstance(node, ast.Assign):
+            try:
+                value = ast.literal_eval(node.value)
+            except (ValueError, SyntaxError, TypeError):
+                value = _Any
+            for t in node.targets:
+                if isinstance(t, ast.Name):
+                    out[t.id] = value
+    return out
+
+
 def notebook_parameters(path: Path) -> set[str]:
     """Names assigned in a notebook's ``parameters``-tagged cell."""
-    nb = json.loads(path.read_text())
-    for cell in nb["cells"]:
-        if "parameters" in cell.get("metadata", {}).get("tags", []):
-            tree = ast.parse("".join(cell["source"]))
-            return {t.id for node in tree.body if isinstance(node, ast.Assign)
-                    for t in node.targets if isinstance(t, ast.Name)}
-    raise PipelineError(f"{path} has no cell tagged 'parameters'")
+    return set(notebook_defaults(path))
+
+
+def _type_name(value: Any) -> str:
+    return "null" if value is None else type(value).__name__
+
+
+def _type_problem(value: Any, default: Any) -> str | None:
+    """Why ``value`` cannot replace ``default`` (None: it can)."""
+    if default is None or default is _Any:
+        return None
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    elif isinstance(default, str):
+        ok = isinstance(value, str)
+    elif isinstance(default, (list, tuple)):
+        if not isinstance(value, list):
+            return f"expected a list (the default is {default!r}), got {_type_name(value)} {value!r}"
+        kinds = {type(d) for d in default}
+        if len(kinds) == 1:
+            for i, v in enumerate(value):
+                problem = _type_problem(v, default[0])
+                if problem:
+                    return f"item {i}: {problem}"
+        return None
+    elif isinstance(default, dict):
+        ok = isinstance(value, dict)
+    else:
+        return None
+    if ok:
+        return None
+    want = "number" if isinstance(default, float) else _type_name(default)
+    article = "an" if want == "int" else "a"
+    return f"expected {article} {want} (the default is {default!r}), got {_type_name(value)} {value!r}"
+
+
+def _check_preset_name(name: Any) -> Path:
+    if not isinstance(name, str) or not _PRESET_RE.match(name):
+        raise PipelineError(f"invalid preset name {name!r}: a file name of presets/ without .yaml "
+                            f"(letters, digits, '_', '-'); available: {', '.join(available_presets())}")
+    path = PRESETS / f"{name}.yaml"
+    if path.resolve().parent != PRESETS.resolve():
+        raise PipelineError(f"preset {name!r} resolves outside {PRESETS} ({path.resolve()})")
+    if not path.is_file():
+        raise PipelineError(f"unknown preset {name!r}; available: {', '.join(available_presets())}")
+    return path
+
+
+def _notebook_path(where: str, notebook: Any) -> Path:
+    if not isinstance(notebook, str):
+        raise PipelineError(f"{where}: 'notebook' must be a file name of notebooks/, "
+                            f"got {_type_name(notebook)} {notebook!r}")
+    if not _NOTEBOOK_RE.match(notebook):
+        raise PipelineError(f"{where}: notebook {notebook!r} is not a plain .ipynb file name of notebooks/")
+    nb = NOTEBOOKS / notebook
+    if nb.resolve().parent != NOTEBOOKS.resolve():
+        raise PipelineError(f"{where}: notebook {notebook!r} resolves outside {NOTEBOOKS} ({nb.resolve()})")
+    if not nb.is_file():
+        raise PipelineError(f"{where}: notebook {notebook!r} not found in notebooks/")
+    return nb
+
+
+def _check_stage_name(where: str, name: str) -> None:
+    if not _NAME_RE.match(name) or ".." in name:
+        raise PipelineError(f"{where}: stage name {name!r} is not a plain file name (letters, digits, '_', '-', "
+                            "'+', '=', inner dots; no '/', no leading dot): it names runs/<preset>/<name>.ipynb")
 
 
 def load_preset(name: str) -> list[Stage]:
     """Reads, expands and validates a preset.
 
     Raises:
-      PipelineError: unknown preset, malformed file, unknown notebook or
-        parameter, or a ``needs`` that matches no earlier stage.
+      PipelineError: unknown or invalid preset name, malformed file, a key of
+        the wrong type, unknown notebook or parameter, a value whose type
+        differs from the notebook's default, a path outside the repository's
+        ``presets/``, ``notebooks/``, ``runs/<preset>/``, or a ``needs``
+        that matches no earlier stage. The message names file, stage, key.
     """
-    path = PRESETS / f"{name}.yaml"
-    if not path.is_file():
-        raise PipelineError(f"unknown preset {name!r}; available: {', '.join(available_presets())}")
+    path = _check_preset_name(name)
     try:
-        raw = yaml.safe_load(path.read_text()) or {}
+        raw = yaml.safe_load(path.read_text())
     except yaml.YAMLError as err:
-        raise PipelineError(f"{path}: not valid YAML: {err}") from err
+        raise PipelineError(f"{path}: not valid YAML: {' '.join(str(err).split())}") from err
+    except (OSError, UnicodeDecodeError) as err:
+        raise PipelineError(f"{path}: cannot read ({err})") from err
+    raw = {} if raw is None else raw
     if not isinstance(raw, dict):
-        raise PipelineError(f"{path}: expected a mapping with 'stages'")
+        raise PipelineError(f"{path}: expected a mapping with 'stages', got {_type_name(raw)}")
     unknown = set(raw) - {"description", "stages"}
     if unknown:
-        raise PipelineError(f"{path}: unknown top-level keys {sorted(unknown)}; valid: description, stages")
+        raise PipelineError(f"{path}: unknown top-level keys {sorted(map(str, unknown))}; valid: description, stages")
+    if raw.get("description") is not None and not isinstance(raw["description"], str):
+        raise PipelineError(f"{path}: 'description' must be text, got {_type_name(raw['description'])}")
+    entries = raw.get("stages")
+    if entries is None:
+        entries = []
+    if not isinstance(entries, list):
+        raise PipelineError(f"{path}: 'stages' must be a list of stage mappings, got {_type_name(entries)} {entries!r}")
     stages: list[Stage] = []
-    for i, entry in enumerate(raw.get("stages") or []):
-        if not isinstance(entry, dict) or "notebook" not in entry:
-            raise PipelineError(f"{path}: stage {i} needs a 'notebook'")
-        bad = set(entry) - {"notebook", "name", "parameters", "foreach", "needs"}
+    for i, entry in enumerate(entries):
+        where = f"{path}: stage {i}"
+        if not isinstance(entry, dict):
+            raise PipelineError(f"{where}: expected a mapping with a 'notebook', got {_type_name(entry)} {entry!r}")
+        if "notebook" not in entry:
+            raise PipelineError(f"{where} needs a 'notebook'")
+        bad = set(entry) - set(_STAGE_KEYS)
         if bad:
-            raise PipelineError(f"{path}: stage {i}: unknown keys {sorted(bad)}; "
-                                "valid: notebook, name, parameters, foreach, needs")
-        nb = NOTEBOOKS / entry["notebook"]
-        if not nb.is_file():
-            raise PipelineError(f"{path}: stage {i}: notebook {entry['notebook']!r} not found in notebooks/")
-        allowed = notebook_parameters(nb)
-        base = dict(entry.get("parameters") or {})
-        foreach = dict(entry.get("foreach") or {})
-        extra = (set(base) | set(foreach)) - allowed
+            raise PipelineError(f"{where}: unknown keys {sorted(map(str, bad))}; valid: {', '.join(_STAGE_KEYS)}")
+        nb = _notebook_path(where, entry["notebook"])
+        where = f"{where} ({entry['notebook']})"
+        defaults = notebook_defaults(nb)
+        base = entry.get("parameters")
+        base = {} if base is None else base
+        if not isinstance(base, dict):
+            raise PipelineError(f"{where}: 'parameters' must be a mapping, got {_type_name(base)} {base!r}")
+        foreach = entry.get("foreach")
+        foreach = {} if foreach is None else foreach
+        if not isinstance(foreach, dict):
+            raise PipelineError(f"{where}: 'foreach' must be a mapping of parameter → list, "
+                                f"got {_type_name(foreach)} {foreach!r}")
+        for k, values in foreach.items():
+            if not isinstance(values, list):
+                hint = f"; for one value write [{values}]" if isinstance(values, (str, int, float)) else ""
+                raise PipelineError(f"{where}: foreach.{k} must be a list of values, got {_type_name(values)} "
+                                    f"{values!r}{hint}")
+            if not values:
+                raise PipelineError(f"{where}: foreach.{k} is an empty list (the stage would not run)")
+        extra = (set(base) | set(foreach)) - set(defaults)
         if extra:
-            raise PipelineError(
-                f"{path}: stage {i} ({entry['notebook']}): unknown parameters {sorted(extra)}; "
-                f"the notebook takes: {', '.join(sorted(allowed))}"
-            )
-        template = entry.get("name") or Path(entry["notebook"]).stem + "".join(f"-{{{k}}}" for k in foreach)
-        needs = entry.get("needs") or []
-        needs = [needs] if isinstance(needs, str) else list(needs)
+            raise PipelineError(f"{where}: unknown parameters {sorted(map(str, extra))}; "
+                                f"the notebook takes: {', '.join(sorted(defaults))}")
+        reserved = sorted((set(base) | set(foreach)) & set(INJECTED))
+        if reserved:
+            raise PipelineError(f"{where}: parameters {reserved} are set by the pipeline (preset, artifacts/<preset>, "
+                                "figures/<preset>); remove them from the preset")
+        for k, v in base.items():
+            problem = _type_problem(v, defaults[k])
+            if problem:
+                raise PipelineError(f"{where}: parameters.{k}: {problem}")
+        for k, values in foreach.items():
+            for j, v in enumerate(values):
+                problem = _type_problem(v, defaults[k])
+                if problem:
+                    raise PipelineError(f"{where}: foreach.{k}[{j}]: {problem}")
+        template = entry.get("name")
+        if template is None:
+            template = nb.stem + "".join(f"-{{{k}}}" for k in foreach)
+        elif not isinstance(template, str):
+            raise PipelineError(f"{where}: 'name' must be text, got {_type_name(template)} {template!r}")
+        needs = entry.get("needs")
+        needs = [] if needs is None else [needs] if isinstance(needs, str) else needs
+        if not isinstance(needs, list) or not all(isinstance(p, str) for p in needs):
+            raise PipelineError(f"{where}: 'needs' must be a stage name or pattern, or a list of them, "
+                                f"got {entry.get('needs')!r}")
         for pattern in needs:
             if not any(fnmatch.fnmatchcase(s.name, pattern) for s in stages):
-                raise PipelineError(f"{path}: stage {i}: needs {pattern!r}, which matches no earlier stage")
+                raise PipelineError(f"{where}: needs {pattern!r}, which matches no earlier stage")
         keys = list(foreach)
+        upstream = tuple(s.name for s in stages if any(fnmatch.fnmatchcase(s.name, pat) for pat in needs))
         for values in itertools.product(*(foreach[k] for k in keys)) if keys else [()]:
             item = dict(zip(keys, values))
-            stages.append(Stage(template.format(**item), entry["notebook"], {**base, **item},
-                                tuple(s.name for s in stages for pat in needs if fnmatch.fnmatchcase(s.name, pat))))
+            try:
+                stage_name = template.format(**item)
+            except (KeyError, IndexError, ValueError, AttributeError) as err:
+                raise PipelineError(f"{where}: name {template!r}: cannot fill it from foreach "
+                                    f"{sorted(map(str, foreach))} ({type(err).__name__}: {err})") from None
+            _check_stage_name(where, stage_name)
+            stages.append(Stage(stage_name, entry["notebook"], {**base, **item}, upstream))
     if not stages:
         raise PipelineError(f"{path}: no stages")
     names = [s.name for s in stages]
@@ -140,15 +349,183 @@ def load_preset(name: str) -> list[Stage]:
     return stages
 
 
-def stage_key(stage: Stage, preset: str, upstream: dict[str, str] | None = None) -> str:
-    """Content hash of a stage: notebook bytes, parameters, package version, upstream keys."""
-    h = hashlib.sha256()
-    h.update((NOTEBOOKS / stage.notebook).read_bytes())
-    h.update(json.dumps(stage.parameters, sort_keys=True, default=str).encode())
-    h.update(f"{preset}:{cmtouch.__version__}".encode())
-    for name in sorted(stage.needs):
-        h.update(f"{name}={(upstream or {})[name]}".encode())
-    return h.hexdigest()
+def _sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def stage_components(stage: Stage, preset: str, upstream: dict[str, str] | None = None,
+                     library: str | None = None) -> dict[str, Any]:
+    """The parts of a stage's key: notebook, parameters, library, upstream keys (each a hash)."""
+    try:
+        notebook = _sha((NOTEBOOKS / stage.notebook).read_bytes())
+    except OSError as err:
+        raise PipelineError(f"stage {stage.name}: cannot read {NOTEBOOKS / stage.notebook} ({err})") from err
+    return {
+        "format": KEY_FORMAT,
+        "preset": preset,
+        "notebook": notebook,
+        "parameters": _sha(json.dumps(stage.parameters, sort_keys=True, default=str).encode()),
+        "library": library if library is not None else library_digest(),
+        "upstream": {name: (upstream or {})[name] for name in sorted(stage.needs)},
+    }
+
+
+def stage_key(stage: Stage, preset: str, upstream: dict[str, str] | None = None, library: str | None = None) -> str:
+    """Content hash of a stage: notebook bytes, parameters, library source, upstream keys."""
+    components = stage_components(stage, preset, upstream, library)
+    return _sha(json.dumps(components, sort_keys=True).encode())
+
+
+def _read_record(path: Path) -> tuple[dict | None, str | None]:
+    if not path.is_file():
+        return None, None
+    try:
+        record = json.loads(path.read_text())
+        if not isinstance(record, dict):
+            raise ValueError("not a mapping")
+        return record, None
+    except (OSError, ValueError) as err:
+        return None, f"unreadable record {path} ({err})"
+
+
+def _reasons(record: dict | None, problem: str | None, components: dict, key: str, out: Path,
+             library: dict[str, str], params: dict) -> list[str]:
+    if problem:
+        return [problem]
+    if record is None:
+        return ["never run (no record)"]
+    reasons = []
+    if record.get("key") != key:
+        old = record.get("components")
+        if not isinstance(old, dict) or old.get("format") != KEY_FORMAT:
+            reasons.append("record from an older pipeline (no component hashes)")
+        else:
+            if old.get("notebook") != components["notebook"]:
+                reasons.append("notebook changed")
+            if old.get("parameters") != components["parameters"]:
+                before = record.get("parameters") if isinstance(record.get("parameters"), dict) else {}
+                diff = sorted(k for k in set(before) | set(params) if before.get(k) != params.get(k))
+                reasons.append(f"parameters changed ({', '.join(diff)})" if diff else "parameters changed")
+            if old.get("library") != components["library"]:
+                files = changed_files(record.get("library_files") or {}, library) if record.get("library_files") else []
+                shown = ", ".join(files[:3]) + (f", +{len(files) - 3} more" if len(files) > 3 else "")
+                reasons.append(f"library changed ({shown})" if files else "library changed")
+            old_up = old.get("upstream") or {}
+            ups = sorted(n for n in set(old_up) | set(components["upstream"])
+                         if old_up.get(n) != components["upstream"].get(n))
+            if ups:
+                shown = ", ".join(ups[:3]) + (f", +{len(ups) - 3} more" if len(ups) > 3 else "")
+                reasons.append(f"upstream changed ({shown})")
+            if old.get("preset") != components["preset"]:
+                reasons.append("preset name changed")
+            if not reasons:
+                reasons.append("key changed")
+    if not out.is_file():
+        reasons.append(f"executed notebook {out} missing")
+    return reasons
+
+
+@dataclass
+class Context:
+    """Where a preset's run reads and writes (see :func:`run`)."""
+
+    preset: str
+    runs_dir: Path
+    figures_dir: Path
+    artifacts_dir: Path
+
+    @property
+    def records(self) -> Path:
+        return self.runs_dir / ".stages"
+
+
+def make_context(preset: str, runs_dir: Path | None = None, figures_dir: Path | None = None,
+                 artifacts_dir: Path | None = None) -> Context:
+    """Default directories of a preset (``runs/<preset>``, ``figures/<preset>``, ``artifacts/<preset>``)."""
+    from cmtouch.paths import artifacts_dir as default_artifacts
+
+    _check_preset_name(preset)
+    return Context(preset, Path(runs_dir or ROOT / "runs" / preset), Path(figures_dir or ROOT / "figures" / preset),
+                   Path(artifacts_dir) if artifacts_dir else Path(default_artifacts(preset)))
+
+
+def plan(ctx: Context, force: bool = False, stages: list[Stage] | None = None) -> list[StagePlan]:
+    """Decides, for every stage, cached or would run and why; starts no kernel, writes nothing."""
+    stages = load_preset(ctx.preset) if stages is None else stages
+    files = library_files()
+    library = library_digest(files)
+    keys: dict[str, str] = {}
+    out_plans = []
+    for stage in stages:
+        declared = notebook_parameters(NOTEBOOKS / stage.notebook)
+        injected = {"preset": ctx.preset, "artifacts_dir": str(ctx.artifacts_dir), "out_dir": str(ctx.figures_dir)}
+        params = {**stage.parameters, **{k: v for k, v in injected.items() if k in declared}}
+        full = Stage(stage.name, stage.notebook, params, stage.needs)
+        components = stage_components(full, ctx.preset, keys, library)
+        key = _sha(json.dumps(components, sort_keys=True).encode())
+        keys[stage.name] = key
+        out = ctx.runs_dir / f"{stage.name}.ipynb"
+        record_path = ctx.records / f"{stage.name}.json"
+        record, problem = _read_record(record_path)
+        reasons = _reasons(record, problem, components, key, out, files, params)
+        if force:
+            reasons = ["forced (--force)"] + reasons
+        out_plans.append(StagePlan(full, key, components, not reasons, reasons, out, record_path, files))
+    return out_plans
+
+
+def _writable(path: Path, what: str) -> None:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise PipelineError(f"cannot create {what} {path}: {err.strerror or err}") from err
+
+
+def execute_stage(ctx: Context, p: StagePlan, label: str) -> None:
+    """Runs one planned stage with papermill and writes its record.
+
+    Raises:
+      PipelineError: a failing cell (naming the executed notebook), or a
+        write that failed (full disk, permissions), naming the path.
+    """
+    import papermill as pm
+
+    stage = p.stage
+    print(f"{label} {stage.name}: running {stage.notebook} ({'; '.join(p.reasons)})", flush=True)
+    start = time.time()
+    try:
+        pm.execute_notebook(str(NOTEBOOKS / stage.notebook), str(p.out), parameters=stage.parameters,
+                            kernel_name=KERNEL, cwd=str(ROOT), progress_bar=False)
+    except pm.PapermillExecutionError as err:
+        raise PipelineError(f"stage {stage.name} failed; executed notebook: {p.out}\n{err}") from err
+    except OSError as err:
+        where = err.filename or p.out
+        raise PipelineError(f"stage {stage.name}: cannot write {where}: {err.strerror or err} "
+                            f"(executed notebook: {p.out})") from err
+    try:
+        atomic_write_json(p.record, {"key": p.key, "components": p.components, "library_files": p.library_files,
+                                     "seconds": round(time.time() - start, 1), "parameters": stage.parameters,
+                                     "needs": list(stage.needs)})
+    except OSError as err:
+        raise PipelineError(f"stage {stage.name}: cannot write its record {p.record}: {err.strerror or err}") from err
+    print(f"{label} {stage.name}: done in {time.time() - start:.0f} s", flush=True)
+
+
+def dry_run(preset: str, runs_dir: Path | None = None, figures_dir: Path | None = None, force: bool = False,
+            artifacts_dir: Path | None = None, file=None) -> list[StagePlan]:
+    """Prints every stage as ``cached`` or ``would run: <why>``; starts no kernel, writes nothing.
+
+    Returns:
+      The plans (``StagePlan.cached``, ``.reasons``).
+    """
+    ctx = make_context(preset, runs_dir, figures_dir, artifacts_dir)
+    plans = plan(ctx, force)
+    file = sys.stdout if file is None else file
+    for number, p in enumerate(plans, 1):
+        print(f"[{preset} {number}/{len(plans)}] {p.stage.name}: {p.status}", file=file)
+    n = sum(not p.cached for p in plans)
+    print(f"[{preset}] dry run: {n} of {len(plans)} stage(s) would run", file=file)
+    return plans
 
 
 def run(preset: str, runs_dir: Path | None = None, figures_dir: Path | None = None, force: bool = False,
@@ -167,45 +544,29 @@ def run(preset: str, runs_dir: Path | None = None, figures_dir: Path | None = No
       The names of the stages that were executed (not skipped).
 
     Raises:
-      PipelineError: a bad preset, or a failing cell (with the executed
-        notebook's path).
+      PipelineError: a bad preset, a failing cell (with the executed
+        notebook's path), or a failed write (naming the path).
     """
-    import papermill as pm
-
-    stages = load_preset(preset)
-    runs_dir = Path(runs_dir or ROOT / "runs" / preset)
-    figures_dir = Path(figures_dir or ROOT / "figures" / preset)
-    from cmtouch.paths import artifacts_dir as default_artifacts
-
-    artifacts_dir = Path(artifacts_dir) if artifacts_dir else default_artifacts(preset)
-    records = runs_dir / ".stages"
-    records.mkdir(parents=True, exist_ok=True)
-    figures_dir.mkdir(parents=True, exist_ok=True)
+    ctx = make_context(preset, runs_dir, figures_dir, artifacts_dir)
+    plans = plan(ctx, force)
+    _writable(ctx.records, "the stage records directory")
+    _writable(ctx.figures_dir, "the figures directory")
+    for d in (ctx.runs_dir, ctx.records):
+        remove_stale_temps(d)  # left by a pipeline killed mid-write
     executed = []
-    keys: dict[str, str] = {}
-    total = len(stages)
-    for number, stage in enumerate(stages, 1):
-        declared = notebook_parameters(NOTEBOOKS / stage.notebook)
-        injected = {"preset": preset, "artifacts_dir": str(artifacts_dir), "out_dir": str(figures_dir)}
-        params = {**stage.parameters, **{k: v for k, v in injected.items() if k in declared}}
-        key = stage_key(Stage(stage.name, stage.notebook, params, stage.needs), preset, keys)
-        keys[stage.name] = key
-        out = runs_dir / f"{stage.name}.ipynb"
-        record = records / f"{stage.name}.json"
-        if not force and out.is_file() and record.is_file() and json.loads(record.read_text()).get("key") == key:
-            print(f"[{preset} {number}/{total}] {stage.name}: cached, skipped")
+    for number, p in enumerate(plans, 1):
+        label = f"[{preset} {number}/{len(plans)}]"
+        if p.cached:
+            print(f"{label} {p.stage.name}: cached, skipped")
             continue
-        print(f"[{preset} {number}/{total}] {stage.name}: running {stage.notebook}", flush=True)
-        start = time.time()
-        try:
-            pm.execute_notebook(str(NOTEBOOKS / stage.notebook), str(out), parameters=params,
-                                kernel_name=KERNEL, cwd=str(ROOT), progress_bar=False)
-        except pm.PapermillExecutionError as err:
-            raise PipelineError(f"stage {stage.name} failed; executed notebook: {out}\n{err}") from err
-        atomic_write_json(record, {"key": key, "seconds": round(time.time() - start, 1), "parameters": params,
-                                   "needs": list(stage.needs)})
-        executed.append(stage.name)
-        print(f"[{preset} {number}/{total}] {stage.name}: done in {time.time() - start:.0f} s", flush=True)
+        execute_stage(ctx, p, label)
+        executed.append(p.stage.name)
+    if executed or not (ctx.figures_dir / "notebooks" / "index.md").is_file():
+        # The readable record: the executed notebooks, cleaned, under figures/<preset>/notebooks/.
+        from cmtouch.report.notebook_record import export_record
+
+        export_record(preset, ctx.runs_dir, ctx.figures_dir / "notebooks")
+        print(f"[{preset}] executed notebooks → {ctx.figures_dir / 'notebooks'}")
     return executed
 
 
@@ -216,12 +577,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--figures-dir", type=Path)
     parser.add_argument("--artifacts-dir", type=Path)
     parser.add_argument("--force", action="store_true", help="rerun cached stages")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="list each stage as cached or 'would run: <why>'; start no kernel, write nothing")
     args = parser.parse_args(argv)
     try:
-        run(args.preset, args.runs_dir, args.figures_dir, args.force, args.artifacts_dir)
+        if args.dry_run:
+            dry_run(args.preset, args.runs_dir, args.figures_dir, args.force, args.artifacts_dir)
+        else:
+            run(args.preset, args.runs_dir, args.figures_dir, args.force, args.artifacts_dir)
     except PipelineError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    except OSError as err:
+        print(f"error: {err.filename or ''}{': ' if err.filename else ''}{err.strerror or err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted; rerun to resume at the first stage without a record", file=sys.stderr)
+        return 130
     return 0
 
 

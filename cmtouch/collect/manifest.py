@@ -13,7 +13,8 @@ Layout of the JSON (keys sorted)::
     identity      fields that decide the bytes (CollectConfig.identity); a
                   rerun into the directory must match them
     env           the environment's configuration (EnvConfig fields)
-    versions      python, numpy, mujoco, torch, cmtouch, dm-env (first run)
+    versions      python, numpy, mujoco, torch, cmtouch, dm-env, and the
+                  machine: architecture, CPU model, SIMD flags (first run)
     seeds         root seed and the derivation rule of every episode seed
     layout        how episode ids map to (class, pose, repetition)
     config        the latest run's full CollectConfig
@@ -35,6 +36,7 @@ import importlib.metadata
 import json
 import os
 import platform
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -52,6 +54,8 @@ __all__ = [
     "ManifestError",
     "ShardRecord",
     "atomic_write_text",
+    "check_shard",
+    "machine_info",
     "package_versions",
     "sha256_file",
 ]
@@ -65,11 +69,46 @@ class ConfigMismatchError(ValueError):
     """A rerun whose configuration differs from the directory's collection."""
 
 
-def package_versions() -> dict[str, str | None]:
-    """Versions of the packages an episode's bytes depend on (no imports).
+# SIMD / floating-point features that can change numerical results (MuJoCo, BLAS, torch kernels).
+_SIMD_FLAG = re.compile(r"^(sse\d?|ssse3|sse4_[12]|avx.*|fma.*|f16c|amx.*|asimd.*|sve.*|neon|fp(16|hp)?|fphp|bf16|i8mm)$")
+
+
+def machine_info() -> dict[str, str | None]:
+    """The machine an episode's bytes were computed on (for the manifest).
+
+    Physics and kernels may pick different code paths on different CPUs
+    (AVX2 vs AVX-512 vs NEON), so the manifest records them next to the
+    package versions; a cross-machine comparison can then name the cause.
 
     Returns:
-      name → version (None when not installed).
+      ``machine`` (e.g. x86_64), ``cpu_model`` (``/proc/cpuinfo`` model name,
+      or ``platform.processor()``), ``cpu_flags`` (the SIMD/FP feature flags,
+      sorted, space separated; None when unknown).
+    """
+    model, flags = None, None
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip().lower()
+                if model is None and key in ("model name", "cpu model", "hardware"):
+                    model = value.strip() or None
+                elif flags is None and key in ("flags", "features"):
+                    flags = " ".join(sorted({x for x in value.split() if _SIMD_FLAG.match(x)}))
+                if model is not None and flags is not None:
+                    break
+    except OSError:
+        pass
+    return {"machine": platform.machine() or None, "cpu_model": model or platform.processor() or None,
+            "cpu_flags": flags}
+
+
+def package_versions() -> dict[str, str | None]:
+    """Versions of the packages an episode's bytes depend on (no imports), and the machine.
+
+    Returns:
+      name → version (None when not installed), plus :func:`machine_info`'s
+      ``machine``, ``cpu_model`` and ``cpu_flags``.
     """
     out: dict[str, str | None] = {"python": platform.python_version()}
     for name in ("numpy", "mujoco", "torch", "cmtouch", "dm-env"):
@@ -77,6 +116,7 @@ def package_versions() -> dict[str, str | None]:
             out[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
             out[name] = None
+    out.update(machine_info())
     return out
 
 
@@ -87,6 +127,30 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
         for chunk in iter(lambda: f.read(1 << 22), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def check_shard(path: str | os.PathLike[str], record: "ShardRecord", verify: bool = True) -> None:
+    """Checks one listed shard against its manifest entry.
+
+    Args:
+      path: the shard file.
+      record: its manifest entry.
+      verify: also compare the sha256 (streamed); False checks existence and size only.
+
+    Raises:
+      ManifestError: missing, another size (a zero-length file included), or
+        another sha256; the message names the file.
+    """
+    path = os.fspath(path)
+    try:
+        size = os.path.getsize(path)
+    except FileNotFoundError:
+        raise ManifestError(f"{path}: listed in the manifest but missing") from None
+    if size != record.bytes:
+        raise ManifestError(f"{path}: {size} bytes, the manifest lists {record.bytes} (truncated, replaced or "
+                            "modified)")
+    if verify and sha256_file(path) != record.sha256:
+        raise ManifestError(f"{path}: contents differ from the manifest's sha256 (modified or corrupt)")
 
 
 @dataclasses.dataclass
@@ -201,6 +265,12 @@ class Manifest:
             for k in range(s.start, s.end)
         ]
         return sorted(out)
+
+    def held_out_ids(self) -> frozenset[int]:
+        """Global ids of every held-out (test) episode on disk: ``k < test_per_class`` of each class."""
+        tpc = int(self.identity["test_per_class"])
+        return frozenset(cfg.index_of(self.dataset, s.class_id, k) for s in self.shards.values()
+                         for k in range(s.start, min(s.end, tpc)))
 
     def test_split(self) -> dict[int, list[int]]:
         """Class id → its held-out episode ids (classes on disk only)."""

@@ -29,6 +29,29 @@ from cmtouch.data import schema, splits
 from cmtouch.data import tfrecord as tfr
 
 
+def _expand(paths: list[str]) -> tuple[list[str], list[str]]:
+    """Files to read: a directory with a ``manifest.json`` gives exactly its shards (sha256-checked,
+    through ``cmtouch.data.dataset``), and every unlisted shard-like file under it is named, not read."""
+    import warnings as _w
+
+    from cmtouch.data.dataset import MANIFEST_NAME, IgnoredFilesWarning, resolve_dataset
+
+    files: list[str] = []
+    notes: list[str] = []
+    for p in paths:
+        if os.path.isdir(p) and os.path.isfile(os.path.join(p, MANIFEST_NAME)):
+            with _w.catch_warnings():
+                _w.simplefilter("ignore", IgnoredFilesWarning)
+                resolved = resolve_dataset(p, allow_incomplete=True)
+            files += resolved.paths
+            notes += [f"{f}: not listed in {resolved.manifest}; not read" for f in resolved.ignored]
+            if resolved.complete is False:
+                notes.append(f"{resolved.manifest}: collection incomplete (complete: false)")
+        else:
+            files += tfr.expand_paths([p])
+    return files, notes
+
+
 def summarise(
     paths: list[str],
     *,
@@ -50,7 +73,7 @@ def summarise(
       CorruptRecordError: a bad record (``skip_corrupt=False``).
     """
     stats = tfr.ReadStats()
-    files = tfr.expand_paths(paths)
+    files, notes = _expand(paths)
     classes: collections.Counter[int] = collections.Counter()
     poses: collections.Counter[int] = collections.Counter()
     per_file_classes: dict[str, collections.Counter[int]] = collections.defaultdict(collections.Counter)
@@ -73,7 +96,7 @@ def summarise(
                     nonfinite[key] += int(value.size - np.isfinite(value).sum())
         lengths[len(ep[schema.JOINTS_POS])] += 1
 
-    file_rows, warnings = [], []
+    file_rows, warnings = [], list(notes)
     for path in files:
         fs = stats.file(path)
         row: dict[str, Any] = {
@@ -192,6 +215,9 @@ def main(argv: list[str]) -> int:
     except FileNotFoundError as e:
         print(f"cmtouch inspect: {e}", file=sys.stderr)
         return 2
+    except ValueError as e:  # a manifest-checked directory that does not match its manifest
+        print(f"cmtouch inspect: error: {e}", file=sys.stderr)
+        return 1
     except schema.CorruptRecordError as e:
         print(f"cmtouch inspect: error: {e}", file=sys.stderr)
         return 1

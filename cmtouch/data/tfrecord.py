@@ -14,7 +14,10 @@ length larger than what is left in the file before reading or allocating it.
 Every error names the file and the 0-based record index.
 
 GZIP-compressed files (``TFRecordOptions(compression_type="GZIP")``) are
-detected by their magic bytes and read transparently.
+detected by their magic bytes and read transparently; a record's buffer
+grows chunk by chunk with the data, up to its declared length (≤
+``max_record_bytes``), so a small compressed file cannot make the reader
+hold more than about the cap.
 
 CRC32C comes from the ``crc32c`` package (hardware accelerated, already a
 dependency of ``tfrecord``) when it is installed; otherwise a pure-python
@@ -413,13 +416,31 @@ class _Source:
             raise CorruptRecordError(f"corrupt gzip stream ({e})") from None
 
     def read_into(self, n: int) -> bytearray | memoryview:
-        """Reads n bytes into a new writable buffer (plain files: no extra copy)."""
-        if self.size is None:
-            return bytearray(self.read(n))
-        # np.empty skips the zero-fill of bytearray(n), which costs as much as the read.
-        buf = memoryview(np.empty(n, np.uint8))
-        got = self.f.readinto(buf)
-        return buf if got == n else buf[:got]
+        """Reads n bytes into a new writable buffer (no extra copy).
+
+        Plain files: one ``np.empty(n)`` (it skips the zero-fill of
+        ``bytearray(n)``, which costs as much as the read); ``n`` was checked
+        against the file's size. Gzip (size unknown): a buffer grown chunk by
+        chunk as data arrives, so it holds at most what the stream really has
+        and never more than the declared length (itself ≤
+        ``max_record_bytes``) plus the growth slack (≤ 1/8) and one chunk:
+        a small file inflating to a huge record (a decompression bomb) can no
+        longer make the reader hold 2× the cap (chunks + their join + a copy).
+        """
+        if self.size is not None:
+            buf = memoryview(np.empty(n, np.uint8))
+            got = self.f.readinto(buf)
+            return buf if got == n else buf[:got]
+        out = bytearray()
+        try:
+            while len(out) < n:
+                part = self.f.read(min(n - len(out), _CHUNK))
+                if not part:
+                    break
+                out += part  # realloc in place (mremap for large buffers): no transient copy of the record
+        except (EOFError, zlib.error, gzip.BadGzipFile) as e:
+            raise CorruptRecordError(f"corrupt gzip stream ({e})") from None
+        return out
 
     def skip(self, n: int) -> None:
         """Skips n bytes."""
