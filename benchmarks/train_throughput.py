@@ -54,7 +54,7 @@ class _Runner:
     def __init__(self, objective: str, setting: str, variant: str, total_steps: int) -> None:
         import torch
 
-        from cmtouch.models.synthetic import synthetic_paired_episodes
+        from cmtouch.data.synthetic import synthetic_paired_episodes
         from cmtouch.models.touch import Normalizer
         from cmtouch.train import CrossModalModel, EpisodeBatches, PretrainConfig, _pair_generator, _prefetched
 

@@ -63,7 +63,8 @@ from cmtouch.objectives.registry import canonical_name, get_objective, learning_
 CHECKPOINT_FORMAT = "cmtouch.pretrain/1"
 CAMERA_KEY = "camera"
 # Config fields that may differ between a run and its resumption.
-_RESUMABLE_CHANGES = frozenset({"steps", "ckpt_every", "device", "num_threads", "prefetch", "out_dir", "data_dir", "keep_checkpoints"})
+_RESUMABLE_CHANGES = frozenset({"steps", "ckpt_every", "device", "num_threads", "prefetch", "out_dir", "data_dir",
+                                "keep_checkpoints", "keep_steps"})
 _STREAM_BATCH, _STREAM_PAIRS = 1, 2
 
 
@@ -94,6 +95,7 @@ class PretrainConfig:
     vision_steps: int = _f(0, "vision steps K sampled per sequence; 0 = all T (paper). Pairs use sampled steps only")
     ckpt_every: int = _f(1000, "checkpoint every N steps (0: only at the end)")
     keep_checkpoints: int = _f(2, "how many periodic checkpoints to keep besides the final one")
+    keep_steps: tuple[int, ...] = _f((), "steps whose checkpoints are written and kept (the compute curve; 0 = the untrained init)")
     device: str = _f("auto", "auto (CUDA when present, else CPU), cpu, cuda or cuda:N")
     lr: float | None = _f(None, "Adam learning rate (None: paper's, 1e-3 for gen, 1e-4 otherwise)")
     latent_dim: int = _f(128, "size of vision and touch latents")
@@ -104,7 +106,8 @@ class PretrainConfig:
     image_size: int = _f(64, "camera frame side (64 in the paper; must match the data)")
     touch_keys: tuple[str, ...] = _f(TOUCH_KEYS, "episode keys concatenated into the touch input")
     channels_last: bool = _f(True, "channels_last memory format for the convs (faster, same math)")
-    precision: str = _f("fp32", "fp32, or bf16 (autocast; faster on CPUs with AMX / on GPUs, not bit-identical)")
+    precision: str = _f("fp32", "fp32, bf16 (autocast; faster on CPUs with AMX / on GPUs, not bit-identical), or auto "
+                                "(bf16 where the device runs it natively, else fp32; the choice is recorded in the checkpoint)")
     num_threads: int = _f(0, "torch intra-op threads (0: torch's default)")
     prefetch: int = _f(2, "batches assembled ahead by a background thread (0: inline)")
 
@@ -113,6 +116,7 @@ class PretrainConfig:
         set_("objective", canonical_name(self.objective))
         for name in ("vision_channels", "touch_hidden", "decoder_channels"):
             set_(name, tuple(int(c) for c in getattr(self, name)))
+        set_("keep_steps", tuple(sorted({int(s) for s in self.keep_steps})))
         set_("touch_keys", tuple(str(k) for k in self.touch_keys))
         if self.classes is not None:
             set_("classes", tuple(int(c) for c in self.classes))
@@ -124,7 +128,8 @@ class PretrainConfig:
             (self.test_per_class >= 0, f"test_per_class must be >= 0, got {self.test_per_class}"),
             (self.ckpt_every >= 0, f"ckpt_every must be >= 0, got {self.ckpt_every}"),
             (self.keep_checkpoints >= 0, f"keep_checkpoints must be >= 0, got {self.keep_checkpoints}"),
-            (self.precision in ("fp32", "bf16"), f"precision must be fp32 or bf16, got {self.precision!r}"),
+            (all(0 <= s <= self.steps for s in self.keep_steps), f"keep_steps must lie in [0, steps={self.steps}], got {self.keep_steps}"),
+            (self.precision in ("fp32", "bf16", "auto"), f"precision must be fp32, bf16 or auto, got {self.precision!r}"),
             (re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is not None, f"device must be auto, cpu, cuda or cuda:N, got {self.device!r}"),
             (self.touch_hidden[-1] == self.latent_dim if self.touch_hidden else False,
              f"touch_hidden must end with latent_dim={self.latent_dim}, got {self.touch_hidden}"),
@@ -174,40 +179,47 @@ def load_train_episodes(
     classes: Sequence[int] | None = None,
     test_per_class: int = 0,
     split_seed: int = 0,
+    *,
+    verify: bool = True,
+    allow_incomplete: bool = False,
 ) -> list[dict[str, Any]]:
-    """Reads the training episodes of a dataset directory (the one place that knows the data layer).
+    """Reads the training episodes of a dataset directory (through ``cmtouch.data.dataset``).
 
-    Reads every ``*.tfrecord*`` file under ``data_dir`` with
-    ``cmtouch.data.tfrecord.iter_episodes``, skipping files whose name marks
-    them held out (``val`` / ``test``, as in the official release). With
-    ``test_per_class`` > 0 the held-out episodes of
-    ``cmtouch.data.splits.train_test_split`` (per class, over all classes of
-    the directory, ids = ``episode_index`` or file order) are dropped too, so
-    pretraining sees the train split only.
+    With a ``manifest.json`` exactly its shards are read (sha256-checked
+    unless ``verify=False``) and its held-out episodes are left out; without
+    one (the official release) the file-name rules hold (``val``/``test``
+    files held out). ``test_per_class`` > 0 additionally drops the held-out
+    episodes of ``cmtouch.data.splits.train_test_split`` for data whose files
+    do not separate them (manifest-less data only).
 
     Args:
       data_dir: dataset directory.
       classes: keep only episodes with these ``object_id`` (None: all).
-      test_per_class: held-out episodes per class to exclude (0: none; the
-        directory holds training data only).
+      test_per_class: see above (0: none; with a manifest it must be 0 or the manifest's own count).
       split_seed: seed of that split (must be the one evaluation uses).
+      verify: check shard sha256s against the manifest.
+      allow_incomplete: accept a collection whose manifest says ``complete: false``.
 
     Returns:
       List of episode dicts (data contract), all in memory.
 
     Raises:
-      FileNotFoundError: no TFRecord file under ``data_dir``.
-      ValueError: no episode of the requested classes.
+      FileNotFoundError: no such directory or no training file in it.
+      ValueError: a bad dataset (``DatasetError``, naming the file), or no episode of the requested classes.
     """
-    root = Path(data_dir)
-    paths = sorted(p for p in glob.glob(str(root / "**" / "*.tfrecord*"), recursive=True)
-                   if not re.search(r"(^|[_\-.])(val|test)([_\-.]|$)", Path(p).name))
-    if not paths:
-        raise FileNotFoundError(f"load_train_episodes: no training *.tfrecord* files under {root}")
-    from cmtouch.data import splits, tfrecord  # the data layer; imported here so the loop has no hard dependency
+    from cmtouch.data import splits
+    from cmtouch.data.dataset import resolve_dataset
 
-    episodes = list(tfrecord.iter_episodes(paths, keys=(CAMERA_KEY, *TOUCH_KEYS)))
-    if test_per_class > 0:
+    root = Path(data_dir)
+    files = resolve_dataset(root, verify=verify, allow_incomplete=allow_incomplete)
+    if not files.train_paths:
+        raise FileNotFoundError(f"load_train_episodes: no training *.tfrecord* files under {root}")
+    episodes = list(files.iter_episodes("train", keys=(CAMERA_KEY, *TOUCH_KEYS)))
+    if test_per_class > 0 and files.manifest is not None:
+        if test_per_class != files.test_per_class:
+            raise ValueError(f"load_train_episodes: test_per_class={test_per_class} but {files.manifest} holds out "
+                             f"{files.test_per_class} per class; pass 0 (the manifest's split is used)")
+    elif test_per_class > 0:
         labels = [int(ep["object_id"]) for ep in episodes]
         ids = [int(ep.get("episode_index", i)) if int(ep.get("episode_index", -1)) >= 0 else i
                for i, ep in enumerate(episodes)]
@@ -221,6 +233,28 @@ def load_train_episodes(
     if not episodes:
         raise ValueError(f"load_train_episodes: no episodes of classes {sorted(wanted or [])} under {root}")
     return episodes
+
+
+TRAINING_CODE = ("cmtouch/models", "cmtouch/objectives", "cmtouch/train.py")
+
+
+def run_identity(config: "PretrainConfig") -> dict[str, Any]:
+    """What a run's checkpoints are bound to besides their config: the data and the training code.
+
+    ``data``: the dataset's digest and held-out rule (``DatasetFiles.identity``;
+    None for episodes passed in memory without ``data_dir``). ``code``: a
+    digest of the modules that define the computation (models, objectives,
+    the loop), so an edited objective never returns an old checkpoint.
+    """
+    from cmtouch.source import library_digest, library_files
+
+    data = None
+    if config.data_dir is not None:
+        from cmtouch.data.dataset import resolve_dataset
+
+        ident = resolve_dataset(config.data_dir).identity()
+        data = {k: ident[k] for k in ("digest", "dataset", "test_per_class", "held_out_rule")}
+    return {"data": data, "code": library_digest(library_files(parts=TRAINING_CODE))}
 
 
 @dataclass(frozen=True)
@@ -440,7 +474,12 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
     Raises:
       ValueError: the file is not a cmtouch pretraining checkpoint.
     """
-    ckpt = torch.load(Path(path), map_location=map_location, weights_only=True)
+    try:
+        ckpt = torch.load(Path(path), map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise
+    except (EOFError, RuntimeError, OSError, ValueError) as e:  # truncated / corrupt zip, refused pickle
+        raise ValueError(f"{path}: not a readable checkpoint ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'truncated'})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
     return ckpt
@@ -567,6 +606,24 @@ def init_distributed(force: bool | None = None, device_type: str = "cpu") -> Dis
 # The loop.
 
 
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``auto`` → ``bf16`` where the device computes bf16 natively (CUDA with bf16, a CPU with AMX or
+    AVX512-BF16, as oneDNN reports), else ``fp32``; other values are returned as they are.
+
+    Measured (benchmarks/train_throughput.py, 8 × 50, K = 10, one thread, Intel Xeon with AMX, loaded
+    machine): bf16 1.5–2.3× faster per step than fp32 over the seven objectives; on CPUs without
+    native bf16 it is slower, hence the check at run time.
+    """
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    try:
+        return "bf16" if torch.ops.mkldnn._is_mkldnn_bf16_supported() else "fp32"
+    except (AttributeError, RuntimeError):
+        return "fp32"
+
+
 def _device(config: PretrainConfig, local_rank: int) -> torch.device:
     if config.device == "auto":
         return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
@@ -577,30 +634,51 @@ def _device(config: PretrainConfig, local_rank: int) -> torch.device:
     return torch.device(config.device)
 
 
-def _compatible(saved: Mapping[str, Any], config: PretrainConfig, path: Path) -> None:
-    now = config.to_dict()
+def _compatible(ckpt: Mapping[str, Any], config: PretrainConfig, path: Path,
+                identity: Mapping[str, Any] | None = None) -> None:
+    """Raises ValueError unless ``ckpt`` was written by this config (and, if given, this data and code)."""
+    saved, now = ckpt["config"], config.to_dict()
     diff = sorted(k for k in set(saved) | set(now) if k not in _RESUMABLE_CHANGES and saved.get(k) != now.get(k))
+    if identity is not None:
+        old = ckpt.get("identity") or {}
+        diff += [f"{k} (identity)" for k in ("data", "code") if old.get(k) != identity.get(k)]
     if diff:
-        detail = ", ".join(f"{k}: {saved.get(k)!r} → {now.get(k)!r}" for k in diff)
-        raise ValueError(f"{path}: checkpoint was written with a different config ({detail}); use another out_dir")
+        detail = ", ".join(f"{k}: {saved.get(k)!r} → {now.get(k)!r}" if "(identity)" not in k else k for k in diff)
+        raise ValueError(f"{path}: checkpoint was written with a different config, data or code ({detail}); "
+                         "use another out_dir")
 
 
-def _move_aside_if_incompatible(out: Path, config: PretrainConfig) -> Path | None:
-    """Renames ``out`` to ``out.replaced-<n>`` if its newest checkpoint has another config."""
+def _move_aside(out: Path, why: str) -> Path:
+    n = 1
+    while out.with_name(f"{out.name}.replaced-{n}").exists():
+        n += 1
+    target = out.with_name(f"{out.name}.replaced-{n}")
+    out.rename(target)
+    print(f"pretrain: {out} {why}; moved it to {target} (nothing deleted)")
+    return target
+
+
+def _move_aside_if_incompatible(out: Path, config: PretrainConfig, identity: Mapping[str, Any] | None = None) -> Path | None:
+    """Renames ``out`` to ``out.replaced-<n>`` if its newest checkpoint has another config, data or code."""
     found = list_checkpoints(out)
     if not found:
         return None
     try:
-        _compatible(load_checkpoint(found[-1][1])["config"], config, found[-1][1])
+        _compatible(load_checkpoint(found[-1][1]), config, found[-1][1], identity)
         return None
     except ValueError:
-        n = 1
-        while out.with_name(f"{out.name}.replaced-{n}").exists():
-            n += 1
-        target = out.with_name(f"{out.name}.replaced-{n}")
-        out.rename(target)
-        print(f"pretrain: {out} held another config; moved it to {target}")
-        return target
+        return _move_aside(out, "held a run of another config, data or code")
+
+
+def _check_writable(out: Path) -> None:
+    """Fails before any work when ``out`` cannot be written (the message names it)."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"pretrain: cannot write to {out}: {e.strerror or e}") from None
 
 
 def pretrain(
@@ -635,19 +713,50 @@ def pretrain(
     """
     from tqdm.auto import tqdm
 
+    from cmtouch.files import remove_stale_temps
+    from cmtouch.locks import DirectoryLock
+
     if on_config_change not in ("error", "replace"):
         raise ValueError(f"on_config_change must be 'error' or 'replace', not {on_config_change!r}")
     out = Path(config.out_dir)
-    if resume and on_config_change == "replace" and int(os.environ.get("RANK", "0")) == 0:
-        _move_aside_if_incompatible(out, config)
+    main_rank = int(os.environ.get("RANK", "0")) == 0
+    # Inputs first: nothing in out_dir is touched before the data resolves and out_dir is writable.
+    if episodes is None and config.data_dir is None:
+        raise ValueError("pretrain: pass episodes or set config.data_dir")
+    identity = run_identity(config)
+    _check_writable(out)
+    lock = DirectoryLock(out, name=".pretrain.lock", what="pretraining run") if main_rank else None
+    if lock is not None:
+        lock.acquire()
+    try:
+        if main_rank:
+            remove_stale_temps(out, min_age=0)
+            if not resume and list_checkpoints(out):  # starting over: the old run is moved aside, never deleted
+                lock.release()  # type: ignore[union-attr]
+                _move_aside(out, "held checkpoints and --no-resume was given")
+                _check_writable(out)
+                lock = DirectoryLock(out, name=".pretrain.lock", what="pretraining run").acquire()
+            elif resume and on_config_change == "replace" and _move_aside_if_incompatible(out, config, identity):
+                lock.release()  # type: ignore[union-attr]
+                _check_writable(out)
+                lock = DirectoryLock(out, name=".pretrain.lock", what="pretraining run").acquire()
+        return _pretrain_locked(config, episodes, out, identity, resume=resume, progress=progress,
+                                distributed=distributed)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _pretrain_locked(config: PretrainConfig, episodes: Sequence[Mapping[str, Any]] | None, out: Path,
+                     identity: Mapping[str, Any], *, resume: bool, progress: bool, distributed: bool | None) -> Path:
+    """The run itself, with ``out`` locked and validated (see ``pretrain``)."""
+    from tqdm.auto import tqdm
+
     final = checkpoint_path(out, config.steps)
-    if not resume and int(os.environ.get("RANK", "0")) == 0:
-        for _, p in list_checkpoints(out):  # starting over: stale checkpoints would be resumed later
-            p.unlink()
     existing = list_checkpoints(out) if resume else []
     existing = [(s, p) for s, p in existing if s <= config.steps]
     if existing and existing[-1][0] == config.steps:
-        _compatible(load_checkpoint(final)["config"], config, final)
+        _compatible(load_checkpoint(final), config, final, identity)
         return final
 
     device = _device(config, int(os.environ.get("LOCAL_RANK", "0")))
@@ -657,8 +766,7 @@ def pretrain(
     configure_cpu(config.num_threads)
     try:
         if episodes is None:
-            if config.data_dir is None:
-                raise ValueError("pretrain: pass episodes or set config.data_dir")
+            assert config.data_dir is not None
             episodes = load_train_episodes(config.data_dir, config.classes, config.test_per_class, config.split_seed)
         elif config.classes is not None:
             wanted = set(config.classes)
@@ -670,7 +778,7 @@ def pretrain(
 
         ckpt = load_checkpoint(existing[-1][1]) if existing else None
         if ckpt is not None:
-            _compatible(ckpt["config"], config, existing[-1][1])
+            _compatible(ckpt, config, existing[-1][1], identity)
             normalizer = Normalizer(ckpt["normalizer"]["mean"], ckpt["normalizer"]["std"])
         else:
             normalizer = Normalizer.from_arrays(source.touch)
@@ -708,6 +816,8 @@ def pretrain(
                 "format": CHECKPOINT_FORMAT,
                 "step": step,
                 "config": config.to_dict(),
+                "identity": dict(identity),
+                "precision": precision,
                 "model": model.state_dict(),
                 "optimizer": optimizer.state_dict(),
                 "rng": _rng_state(),
@@ -719,13 +829,16 @@ def pretrain(
             torch.save(state, buf)
             atomic_write_bytes(checkpoint_path(out, step), buf.getvalue())
             write_loss_csv(out / "loss.csv", history)
-            periodic = [(s, p) for s, p in list_checkpoints(out) if s != config.steps]
+            periodic = [(s, p) for s, p in list_checkpoints(out) if s != config.steps and s not in config.keep_steps]
             for _, p in periodic[: max(0, len(periodic) - config.keep_checkpoints)]:
                 with contextlib.suppress(FileNotFoundError):
                     p.unlink()
 
-        autocast = (torch.autocast(device.type, dtype=torch.bfloat16) if config.precision == "bf16"
+        precision = resolve_precision(config.precision, device)
+        autocast = (torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16"
                     else contextlib.nullcontext())
+        if start == 0 and 0 in config.keep_steps:
+            save(0)  # the untrained encoder: the compute curve's step 0 (the frozen random baseline, same init)
         bar = tqdm(total=config.steps, initial=start, disable=not (progress and is_main),
                    desc=f"pretrain {config.objective}", unit="step", dynamic_ncols=True)
         t0 = time.perf_counter()
@@ -747,7 +860,7 @@ def pretrain(
                     if not np.isfinite(value):
                         raise FloatingPointError(f"pretrain: loss is {value} at step {step} ({config.objective})")
                     bar.set_postfix(loss=f"{value:.4f}")
-                if step == config.steps or (config.ckpt_every and step % config.ckpt_every == 0):
+                if step == config.steps or step in config.keep_steps or (config.ckpt_every and step % config.ckpt_every == 0):
                     elapsed, t0 = elapsed_now, time.perf_counter()
                     save(step)
         finally:
@@ -813,6 +926,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-resume", action="store_true", help="start over even if out has checkpoints")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     args = p.parse_args(argv)
+    from cmtouch.locks import LockedError
+
     try:
         config = PretrainConfig(
             objective=args.objective, out_dir=args.out, steps=args.steps, data_dir=args.data,
@@ -823,11 +938,11 @@ def main(argv: list[str] | None = None) -> int:
         )
         episodes = None
         if args.synthetic is not None:
-            from cmtouch.models.synthetic import synthetic_paired_episodes
+            from cmtouch.data.synthetic import synthetic_paired_episodes
 
             episodes = synthetic_paired_episodes(args.synthetic, args.seq_len, args.seed)
         path = pretrain(config, episodes, resume=not args.no_resume, progress=not args.no_progress)
-    except (ValueError, FileNotFoundError, argparse.ArgumentTypeError) as e:
+    except (ValueError, FileNotFoundError, argparse.ArgumentTypeError, LockedError) as e:
         print(f"cmtouch pretrain: error: {e}", file=sys.stderr, flush=True)
         return 2
     print(path)

@@ -1,7 +1,7 @@
 description: >
   The laptop-CPU study (2 cores): all 48 props and 10 YCB objects, short pretraining with
-  vision subsampling, 3 few-shot seeds. Budget from measured costs (collection ~45 min,
-  42 pretraining runs of 150 steps, few-shot on cached features; README has the measured time).
+  vision subsampling and bf16, two pretraining seeds for the all-set checkpoints, 3 few-shot
+  seeds, a compute curve. Budget from measured costs (README has the measured time).
 stages:
   - notebook: 00_environment.ipynb
     parameters: {render_size: 160, include_ycb: true, episode_steps: 200, film_every: 20}
@@ -15,26 +15,50 @@ stages:
     parameters: {dataset: ycb, per_class: 180, test_per_class: 60, episode_steps: 100, workers: 2,
                  compare_objects: "0,4,8", compare_episodes: 1, informativeness_shots: "1,5,10",
                  informativeness_steps: 300}
+  # Pretraining (issue 11's recipe): the paper init, bf16 where the CPU runs it natively (AMX /
+  # AVX512-BF16; fp32 elsewhere), 8 × 50 windows with 10 vision frames. The budget goes where the
+  # claims are tested: props-all 600 steps and YCB-all 200, each with two pretraining seeds and five
+  # kept checkpoints for the compute curve (0 = the untrained encoder); Set1/Set2 runs 100 steps.
+  # One torch thread: on 2 cores anything running beside two threads made them ~20x slower.
   - notebook: 02_pretraining.ipynb
     foreach: {objective: [l3, cmdc, tcn, cmc, cpc, cpc_h, gen]}
     needs: ["01_collection-*"]
-    # One torch thread: on 2 cores anything running beside two threads made them ~20x slower.
-    parameters: {steps: 150, batch_size: 8, seq_len: 50, vision_steps: 10, ckpt_every: 50, num_threads: 1}
-  # Few-shot: 300 minibatch steps at lr 1e-3 stand in for the paper's 50 000 full steps at 1e-4
-  # (CPU budget; docs/deviations.md); scratch trains 100 steps; probes and fine-tuning are left
-  # to the paper preset. Pose has two train episodes per pose, so its shots stop at 2.
-  - notebook: 03_few_shot.ipynb
-    foreach: {experiment: [within, unseen, cross]}
-    needs: ["02_pretraining-*"]
-    parameters: &fewshot {shots: [1, 5, 20], seeds: 3, steps: 300, lr: 0.001, batch_size: 64, encoder_steps: 100,
-                          encoder_batch_size: 16, probes: false, finetune: false, num_threads: 1}
-  - name: 03_few_shot-pose
+    parameters: {steps: 600, dataset_steps: {props: 600, ycb: 200}, set_steps: 100, all_seeds: [0, 1],
+                 curve_points: 5, batch_size: 8, seq_len: 50, vision_steps: 10, ckpt_every: 100,
+                 precision: auto, num_threads: 1}
+  # Few-shot: 300 minibatch-64 steps at lr 1e-3 stand in for the paper's 50 000 full steps at 1e-4
+  # (CPU budget; docs/deviations.md). within first: it chooses the headline episode feature on
+  # validation episodes (never test) and reports every feature variant; the others reuse the choice.
+  # Scratch early-stops on a validation part of its shots (patience 3 checks of 50 steps) under a
+  # step cap: 300 in within, 200 in unseen / cross, 100 in pose (1–2 shots per pose leave no
+  # validation part). Probes and fine-tuning are left to the paper preset.
+  - name: 03_few_shot-within
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*"]
-    parameters: {<<: *fewshot, experiment: pose, shots: [1, 2]}
+    parameters: &fewshot {experiment: within, shots: [1, 5, 20], seeds: 3, pretrain_seeds: [0, 1], steps: 300,
+                          lr: 0.001, batch_size: 64, encoder_steps: 300, encoder_batch_size: 16, patience: 3,
+                          probes: false, finetune: false, feature_variants: true, num_threads: 1}
+  - name: 03_few_shot-cross
+    notebook: 03_few_shot.ipynb
+    needs: ["02_pretraining-*", "03_few_shot-within"]
+    parameters: {<<: *fewshot, experiment: cross, encoder_steps: 200, feature_variants: false}
+  - name: 03_few_shot-unseen
+    notebook: 03_few_shot.ipynb
+    needs: ["02_pretraining-*", "03_few_shot-within"]
+    parameters: {<<: *fewshot, experiment: unseen, pretrain_seeds: [0], encoder_steps: 200, feature_variants: false}
+  # Pose has two train episodes per pose, so its shots stop at 2.
+  - name: 03_few_shot-pose
+    notebook: 03_few_shot.ipynb
+    needs: ["02_pretraining-*", "03_few_shot-within"]
+    parameters: {<<: *fewshot, experiment: pose, shots: [1, 2], pretrain_seeds: [0], encoder_steps: 100,
+                 feature_variants: false}
   - notebook: 04_tables.ipynb
     needs: ["03_few_shot-*"]
     parameters: {shots: [1, 5, 20], pose_shots: [1, 2], pose_object_shot: 2}
   - notebook: 05_radar_plots.ipynb
     needs: ["03_few_shot-*"]
     parameters: {confusion_shot: 2}
+  - notebook: 06_compute_curve.ipynb
+    needs: ["02_pretraining-*", "03_few_shot-within"]
+    parameters: {shots: [1, 5, 20], seeds: 2, pretrain_seeds: [0, 1], steps: 300, lr: 0.001, batch_size: 64,
+                 patience: 3, num_threads: 1}

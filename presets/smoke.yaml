@@ -19,14 +19,32 @@ stages:
   - notebook: 02_pretraining.ipynb
     foreach: {objective: [l3, cmdc, tcn, cmc, cpc, cpc_h, gen]}
     needs: ["01_collection-*"]
-    parameters: {steps: 3, batch_size: 2, seq_len: 16, vision_steps: 4, ckpt_every: 0, device: cpu}
-  - notebook: 03_few_shot.ipynb
-    foreach: {experiment: [within, unseen, cross, pose]}
+    parameters: {steps: 3, set_steps: 2, all_seeds: [0, 1], curve_points: 3, batch_size: 2, seq_len: 16,
+                 vision_steps: 4, ckpt_every: 0, device: cpu}
+  # within first: it chooses the headline episode feature on validation episodes; the others reuse it.
+  - name: 03_few_shot-within
+    notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*"]
-    parameters: {shots: [1, 2], seeds: 1, steps: 20, encoder_steps: 3, probes: true, finetune: false}
+    parameters: &fewshot {experiment: within, shots: [1, 2], seeds: 1, pretrain_seeds: [0, 1], steps: 20,
+                          encoder_steps: 3, probes: true, finetune: false, feature_variants: true}
+  - name: 03_few_shot-cross
+    notebook: 03_few_shot.ipynb
+    needs: ["02_pretraining-*", "03_few_shot-within"]
+    parameters: {<<: *fewshot, experiment: cross, feature_variants: false}
+  - name: 03_few_shot-unseen
+    notebook: 03_few_shot.ipynb
+    needs: ["02_pretraining-*", "03_few_shot-within"]
+    parameters: {<<: *fewshot, experiment: unseen, pretrain_seeds: [0], feature_variants: false}
+  - name: 03_few_shot-pose
+    notebook: 03_few_shot.ipynb
+    needs: ["02_pretraining-*", "03_few_shot-within"]
+    parameters: {<<: *fewshot, experiment: pose, feature_variants: false}
   - notebook: 04_tables.ipynb
     needs: ["03_few_shot-*"]
-    parameters: {shots: [1, 2], n_boot: 200}
+    parameters: {shots: [1, 2], pose_object_shot: 1, n_boot: 200}
   - notebook: 05_radar_plots.ipynb
     needs: ["03_few_shot-*"]
     parameters: {confusion_shot: 1}
+  - notebook: 06_compute_curve.ipynb
+    needs: ["02_pretraining-*", "03_few_shot-within"]
+    parameters: {shots: [1, 2], seeds: 1, pretrain_seeds: [0, 1], steps: 20}

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from cmtouch.models.synthetic import synthetic_paired_episodes
+from cmtouch.data.synthetic import synthetic_paired_episodes
 from cmtouch.models.touch import Normalizer, TouchEncoder, touch_input
 from cmtouch.models.vision import VisionEncoder
 from cmtouch.objectives import LEARNING_RATES, LatentBatch, UnknownObjectiveError, canonical_name, get_objective, learning_rate
@@ -172,7 +172,7 @@ def test_cmdc_pairs_balanced_and_reference() -> None:
     total = 0.0
     for p in range(len(pairs.label)):
         b, k = divmod(int(pairs.v_index[p]), K)
-        logits = obj.head(torch.cat([v[b, k], x[pairs.x_seq[p], pairs.x_step[p]]])).detach().tolist()
+        logits = obj.head(v[b, k] * x[pairs.x_seq[p], pairs.x_step[p]]).detach().tolist()
         total += _ce(logits, int(pairs.label[p]))
     assert float(cmdc_loss(obj.head, v, x, pairs).detach()) == pytest.approx(total / len(pairs.label), rel=1e-9)
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from cmtouch import train
-from cmtouch.models.synthetic import synthetic_paired_episodes
+from cmtouch.data.synthetic import synthetic_paired_episodes
 from cmtouch.models.touch import Normalizer, touch_input
 from cmtouch.train import EpisodeBatches, PretrainConfig, load_encoder, pretrain, read_loss_csv
 
@@ -208,7 +208,7 @@ def test_load_train_episodes_from_tfrecords(tmp_path: Path) -> None:
 
 
 def test_changed_config_is_moved_aside_not_lost(tmp_path):
-    from cmtouch.models.synthetic import synthetic_paired_episodes
+    from cmtouch.data.synthetic import synthetic_paired_episodes
     from cmtouch.train import PretrainConfig, list_checkpoints, pretrain
 
     eps = synthetic_paired_episodes(4, 12, 0)

@@ -30,22 +30,24 @@ from __future__ import annotations
 
 import argparse
 import copy
-import glob
-import re
 import sys
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 from pathlib import Path
 
 import numpy as np
 from torch import nn
 
 from cmtouch.evaluate import experiments as ex
-from cmtouch.evaluate.features import cached_features, raw_features, stack_touch_inputs
-from cmtouch.evaluate.fewshot import FewShotConfig, random_encoder_features
+import torch
+
+if TYPE_CHECKING:
+    from cmtouch.models.touch import Normalizer
+
+from cmtouch.evaluate.features import cached_features, extract_features, raw_features, stack_touch_inputs
+from cmtouch.evaluate.fewshot import FewShotConfig
 
 BASELINES: tuple[str, ...] = ("raw", "scratch", "random")
-_HELD_OUT = re.compile(r"(^|[_\-.])(val|test)([_\-.]|$)")
-_DUPLICATES = re.compile(r"(_train\d+)|(_obj\d+_)")
 
 
 def _objectives() -> tuple[str, ...]:
@@ -70,19 +72,45 @@ def canonical_method(name: str) -> str:
         raise ValueError(f"{e}; baselines: {', '.join(BASELINES)}; or 'all'") from None
 
 
-def find_checkpoint(root: str | Path, objective: str, dataset: str, subset: str) -> Path:
-    """The latest checkpoint of (objective, dataset, subset) — the one place that knows the layout.
+def run_dir(root: str | Path, objective: str, dataset: str, subset: str, pretrain_seed: int = 0) -> Path:
+    """The pretraining directory of (objective, dataset, subset, seed) — the one place that knows the layout.
+
+    Seed 0 is ``<objective>/<dataset>-<subset>``; other pretraining seeds add ``-seed<N>``.
+    """
+    name = f"{dataset}-{subset}" + (f"-seed{pretrain_seed}" if pretrain_seed else "")
+    return Path(root) / objective / name
+
+
+def find_checkpoint(root: str | Path, objective: str, dataset: str, subset: str, step: int | None = None,
+                    pretrain_seed: int = 0) -> Path:
+    """The checkpoint of (objective, dataset, subset, seed) at ``step``, checked to be that objective's.
+
+    Args:
+      root: pretraining root.
+      objective, dataset, subset, pretrain_seed: which run.
+      step: the step to take; None = the run's configured final step (read
+        from its newest checkpoint's config), never simply the highest file.
 
     Raises:
-      FileNotFoundError: no ``ckpt-*.pt`` in ``root/<objective>/<dataset>-<subset>/``.
+      FileNotFoundError: no checkpoint of that step (the message lists the steps present).
+      ValueError: the checkpoint was written by another objective or seed.
     """
-    from cmtouch.train import list_checkpoints
+    from cmtouch.train import checkpoint_path, list_checkpoints, load_checkpoint
 
-    d = Path(root) / objective / f"{dataset}-{subset}"
+    d = run_dir(root, objective, dataset, subset, pretrain_seed)
     found = list_checkpoints(d)
     if not found:
-        raise FileNotFoundError(f"no checkpoint ckpt-*.pt for {objective} {dataset}:{subset} in {d}")
-    return found[-1][1]
+        raise FileNotFoundError(f"no checkpoint ckpt-*.pt for {objective} {dataset}:{subset} seed {pretrain_seed} in {d}")
+    if step is None:
+        step = int(load_checkpoint(found[-1][1])["config"]["steps"])
+    path = checkpoint_path(d, step)
+    if not path.is_file():
+        raise FileNotFoundError(f"{d}: no checkpoint of step {step} (present: {[s for s, _ in found]})")
+    config = load_checkpoint(path)["config"]
+    if config.get("objective") != objective or int(config.get("seed", 0)) != int(pretrain_seed):
+        raise ValueError(f"{path}: written by objective {config.get('objective')!r} seed {config.get('seed')}, "
+                         f"evaluated as {objective!r} seed {pretrain_seed}; refusing")
+    return path
 
 
 def load_frozen_encoder(ckpt: Path) -> nn.Module:
@@ -93,46 +121,77 @@ def load_frozen_encoder(ckpt: Path) -> nn.Module:
     return nn.Sequential(normalizer, encoder).eval()
 
 
-def scratch_factory(inputs: np.ndarray) -> Callable[[], nn.Module]:
-    """Factory of a randomly initialised normaliser + TouchEncoder.
+def scratch_factory(norm: "Normalizer") -> Callable[[], nn.Module]:
+    """Factory of a randomly initialised (paper init) TouchEncoder behind a fixed input normaliser.
 
-    The normaliser's statistics come from ``inputs`` (the target's training
-    episodes, never the test rows), playing the part of the pretraining
-    normaliser; each call builds a fresh encoder from the current torch RNG.
+    Args:
+      norm: the input normaliser; by the one normalisation rule (module doc)
+        the statistics of the *source* (pretraining) set's training episodes.
+
+    Each call builds a fresh encoder from the current torch RNG.
     """
-    from cmtouch.models.touch import Normalizer, TouchEncoder
-
-    norm = Normalizer.from_arrays(list(inputs))
+    from cmtouch.models.touch import TouchEncoder
 
     def make() -> nn.Module:
-        return nn.Sequential(copy.deepcopy(norm), TouchEncoder(inputs.shape[-1]))
+        return nn.Sequential(copy.deepcopy(norm), TouchEncoder(norm.dim))
 
     return make
 
 
-def load_pool(data_dir: str | Path, dataset: str) -> ex.EpisodePool:
-    """Reads ``data_dir/<dataset>`` into an ``EpisodePool`` (test = val/test files).
+def source_normalizer(checkpoint: Callable[[str], Path] | None, objectives: Sequence[str],
+                      source_inputs: np.ndarray | None) -> "Normalizer":
+    """The input normaliser of the source set, shared by every method of an experiment.
+
+    The rule (one for all methods, every experiment): touch inputs are
+    standardised with the statistics of the *pretraining* set's training
+    episodes. Pretrained encoders carry them in their checkpoint; the random
+    encoder and scratch take the same statistics (from any objective's
+    checkpoint of that source, else computed from ``source_inputs``, the
+    source set's training episodes).
+    """
+    from cmtouch.models.touch import Normalizer
+
+    if checkpoint is not None:
+        for name in objectives:
+            try:
+                from cmtouch.train import load_encoder
+
+                return load_encoder(checkpoint(name))[1]
+            except FileNotFoundError:
+                continue
+    if source_inputs is None:
+        raise ValueError("source_normalizer: no checkpoint of the source set and no source episodes given")
+    return Normalizer.from_arrays(list(source_inputs))
+
+
+def load_pool(data_dir: str | Path, dataset: str, *, verify: bool = True, allow_incomplete: bool = False) -> ex.EpisodePool:
+    """Reads ``data_dir/<dataset>`` into an ``EpisodePool`` (through ``cmtouch.data.dataset``).
+
+    With a ``manifest.json`` exactly its shards are read, sha256-checked, and
+    the held-out episodes are the manifest's; without one (the release) the
+    ``val``/``test`` files are the test set.
 
     Raises:
-      FileNotFoundError: no TFRecords, or no held-out file.
+      FileNotFoundError: no TFRecords, or no held-out episodes.
+      ValueError: a bad dataset (naming the file), or NaN/Inf in an episode (naming it).
     """
-    from cmtouch.data import tfrecord
+    from cmtouch.data.dataset import resolve_dataset
     from cmtouch.evaluate.features import TOUCH_KEYS
 
     root = Path(data_dir) / dataset
-    paths = sorted(p for p in glob.glob(str(root / "**" / "*.tfrecord*"), recursive=True)
-                   if not _DUPLICATES.search(Path(p).name))
-    if not paths:
+    files = resolve_dataset(root, verify=verify, allow_incomplete=allow_incomplete)
+    if not files.paths:
         raise FileNotFoundError(f"no *.tfrecord* files for dataset {dataset!r} under {root}")
-    test_paths = [p for p in paths if _HELD_OUT.search(Path(p).name)]
-    if not test_paths:
-        raise FileNotFoundError(f"no held-out (val/test) TFRecord file under {root}; the test set must be a separate file")
+    if not files.test_paths:
+        raise FileNotFoundError(f"no held-out episodes under {root} ({files.held_out_rule})")
     episodes, is_test = [], []
-    for p in paths:
-        held = p in test_paths
-        for ep in tfrecord.iter_episodes(p, keys=TOUCH_KEYS):
-            episodes.append(ep)
-            is_test.append(held)
+    for ep, held in files.iter_labelled("all", keys=TOUCH_KEYS):
+        for key in TOUCH_KEYS:
+            if not np.all(np.isfinite(np.asarray(ep[key]))):
+                raise ValueError(f"{root}: episode {ep.get('episode_index', len(episodes))} (object "
+                                 f"{int(np.asarray(ep['object_id']).ravel()[0])}) has NaN/Inf in {key!r}")
+        episodes.append(ep)
+        is_test.append(held)
     if not episodes:
         raise ValueError(f"no episodes under {root}")
     obj = np.array([int(np.asarray(e["object_id"]).ravel()[0]) for e in episodes], dtype=np.int64)
@@ -142,17 +201,25 @@ def load_pool(data_dir: str | Path, dataset: str) -> ex.EpisodePool:
     return ex.EpisodePool(dataset, obj, np.array(is_test, dtype=bool), ori, stack_touch_inputs(episodes))
 
 
+def variant_name(method: str, pooling: str, headline: str) -> str:
+    """A method's name under a feature variant: plain for the headline feature, ``<method>@<pooling>`` otherwise."""
+    return method if pooling == headline else f"{method}@{pooling}"
+
+
 def build_methods(
     names: Sequence[str],
     pool: ex.EpisodePool,
-    checkpoint: Callable[[str], Path],
+    checkpoint: Callable[[str], Path] | None,
     *,
     cache_dir: Path,
-    pooling: str,
+    poolings: Sequence[str],
     device: str,
     root_seed: int,
     finetune: bool,
     probes: bool,
+    normalizer,
+    random_checkpoint: Path | None = None,
+    scratch_poolings: Sequence[str] | None = None,
 ) -> dict[str, ex.Method]:
     """Method name → features / encoder recipe on ``pool``.
 
@@ -161,37 +228,59 @@ def build_methods(
       pool: the target episodes.
       checkpoint: objective → checkpoint path (pretraining set fixed by the caller).
       cache_dir: feature cache.
-      pooling: "last" or "mean".
+      poolings: episode features to evaluate; the first is the headline
+        (plain method names), the others are named ``<method>@<pooling>``.
+        With more than one, the raw last step (``raw@last``) joins ``raw``.
       device: torch device.
-      root_seed: seeds the random-encoder baseline.
+      root_seed: seeds the random-encoder baseline when it has no checkpoint.
       finetune: add ``<objective>+finetune``.
       probes: add ``<objective>+linear`` and ``<objective>+knn``.
+      normalizer: the source set's input normaliser (``source_normalizer``), for scratch and the random encoder.
+      random_checkpoint: the untrained (step-0) checkpoint of the source set:
+        the frozen random encoder with the very init the objectives started
+        from; None builds a fresh paper-init encoder instead.
+      scratch_poolings: poolings scratch trains with (default: the headline only; it is the costly baseline).
 
     Returns:
       The methods.
     """
     assert pool.inputs is not None
-    train_inputs = pool.inputs[~pool.is_test]
+    headline = poolings[0]
     methods: dict[str, ex.Method] = {}
     for name in names:
         if name == "raw":
-            methods[name] = ex.FrozenFeatures(raw_features(pool.inputs))
+            methods["raw"] = ex.FrozenFeatures(raw_features(pool.inputs, "mean+max"))
+            if len(poolings) > 1:
+                methods["raw@last"] = ex.FrozenFeatures(raw_features(pool.inputs, "last"))
         elif name == "scratch":
-            methods[name] = ex.TrainedEncoder(scratch_factory(train_inputs))
+            for p in scratch_poolings or [headline]:
+                methods[variant_name("scratch", p, headline)] = ex.TrainedEncoder(scratch_factory(normalizer), pooling=p)
         elif name == "random":
-            feats = random_encoder_features(scratch_factory(train_inputs), pool.inputs,
-                                            seed=ex.derive_seed(root_seed, "random-encoder"), pooling=pooling, device=device)
-            methods["random-frozen"] = ex.FrozenFeatures(feats)
+            if random_checkpoint is not None:
+                encoder = load_frozen_encoder(random_checkpoint)
+            else:
+                with torch.random.fork_rng(devices=[]):
+                    torch.manual_seed(ex.derive_seed(root_seed, "random-encoder"))
+                    encoder = scratch_factory(normalizer)().eval()
+            for p in poolings:
+                feats = (cached_features(encoder, random_checkpoint, pool.inputs, cache_dir, pooling=p, device=device)
+                         if random_checkpoint is not None
+                         else extract_features(encoder, pool.inputs, pooling=p, device=device))
+                methods[variant_name("random-frozen", p, headline)] = ex.FrozenFeatures(feats)
         else:
+            assert checkpoint is not None
             ckpt = checkpoint(name)
             encoder = load_frozen_encoder(ckpt)
-            feats = cached_features(encoder, ckpt, pool.inputs, cache_dir, pooling=pooling, device=device)
-            methods[name] = ex.FrozenFeatures(feats)
-            if probes:
-                methods[f"{name}+linear"] = ex.FrozenFeatures(feats, "linear")
-                methods[f"{name}+knn"] = ex.FrozenFeatures(feats, "knn")
-            if finetune:
-                methods[f"{name}+finetune"] = ex.TrainedEncoder(lambda e=encoder: copy.deepcopy(e))
+            for p in poolings:
+                feats = cached_features(encoder, ckpt, pool.inputs, cache_dir, pooling=p, device=device)
+                methods[variant_name(name, p, headline)] = ex.FrozenFeatures(feats)
+                if p != headline:
+                    continue
+                if probes:
+                    methods[f"{name}+linear"] = ex.FrozenFeatures(feats, "linear")
+                    methods[f"{name}+knn"] = ex.FrozenFeatures(feats, "knn")
+                if finetune:
+                    methods[f"{name}+finetune"] = ex.TrainedEncoder(lambda e=encoder: copy.deepcopy(e), pooling=p)
     return methods
 
 
@@ -208,7 +297,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, help="dataset root (see module doc)")
     p.add_argument("--checkpoints", type=Path, help="pretraining checkpoint root (see module doc)")
     p.add_argument("--cache", type=Path, help="feature cache dir (default: OUT/features)")
-    p.add_argument("--pooling", choices=("last", "mean"), default="last")
+    p.add_argument("--pooling", choices=("auto", "last", "mean", "last+mean"), default="last",
+                   help="headline episode feature; auto = chosen on validation episodes by the within experiment")
+    p.add_argument("--feature-variants", action="store_true", help="also report the other episode features (<method>@<pooling>)")
+    p.add_argument("--pretrain-steps", type=int, default=None, help="checkpoint step (default: each run's configured final step)")
+    p.add_argument("--pretrain-seeds", type=int, nargs="+", default=[0], help="pretraining seeds to evaluate")
     p.add_argument("--steps", type=int, default=FewShotConfig.steps, help="max MLP steps (paper: 50000)")
     p.add_argument("--encoder-steps", type=int, default=FewShotConfig.encoder_steps, help="cap for scratch / fine-tune")
     p.add_argument("--batch-size", type=int, default=None, help="MLP minibatch (default: full batch)")
@@ -220,6 +313,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--report", action="store_true", help="also write tables, figures and findings to OUT/report")
     p.add_argument("--progress", action="store_true")
     return p
+
+
+BASELINES_WITHOUT_PRETRAINING = ("raw", "scratch")  # their results do not depend on a pretraining seed
+
+
+def _family(method: str) -> str:
+    """``cmc@mean`` → ``cmc``, ``raw@last`` → ``raw``, ``cmc+linear`` → ``cmc+linear``."""
+    return method.split("@", 1)[0]
 
 
 def run_experiment(
@@ -238,6 +339,10 @@ def run_experiment(
     finetune: bool = False,
     probes: bool = False,
     progress: bool = False,
+    pretrain_steps: int | None = None,
+    pretrain_seeds: Sequence[int] = (0,),
+    feature_variants: bool = False,
+    scratch_variants: bool = False,
 ):
     """Runs one experiment over ``methods`` and writes ``out/<experiment>.csv``.
 
@@ -245,49 +350,119 @@ def run_experiment(
       experiment: one of :data:`cmtouch.evaluate.experiments.EXPERIMENTS`.
       methods: canonical objective names and/or baselines (``raw``, ``scratch``, ``random``).
       data: dataset root (``data/<props|ycb>/`` with ``*-test`` held-out shards).
-      checkpoints: pretraining root (``<objective>/<dataset>-<set>/ckpt-*.pt``).
+      checkpoints: pretraining root (``<objective>/<dataset>-<set>[-seed<N>]/ckpt-*.pt``).
       out: results directory.
       datasets: restrict to these datasets (default both).
-      shots, seeds, config, root_seed: the few-shot protocol.
+      shots, seeds, config, root_seed: the few-shot protocol. ``config.pooling``
+        "auto" takes the headline feature chosen on validation episodes
+        (``feature_choice``): the within experiment chooses it, the others read it.
       cache: feature cache (default ``out/features``).
       finetune, probes: add the fine-tuned and probe variants.
       progress: show progress bars.
+      pretrain_steps: the checkpoint step to evaluate (None: each run's configured final step).
+      pretrain_seeds: pretraining seeds to evaluate; results carry a
+        ``pretrain_seed`` column (raw and scratch, which never see a
+        pretrained encoder, are run once and paired with every seed).
+      feature_variants: also report every other pooling as ``<method>@<pooling>`` (and ``raw@last``),
+        on the first pretraining seed.
+      scratch_variants: scratch trains under every pooling too (costly).
 
     Returns:
       ``(results DataFrame, pose confusions dict)``.
     """
+    import dataclasses as _dc
+
     import pandas as pd
+
+    from cmtouch.evaluate import feature_choice
+    from cmtouch.evaluate.features import POOLINGS
 
     out = Path(out)
     cache = Path(cache) if cache is not None else out / "features"
     datasets = list(datasets or ex.DATASETS)
-    run_kw = dict(shots=shots, seeds=seeds, config=config, root_seed=root_seed, progress=progress)
-    build_kw = dict(cache_dir=cache, pooling=config.pooling, device=config.device, root_seed=root_seed,
-                    finetune=finetune, probes=probes)
     names = list(methods)
+    objectives = [n for n in names if n not in BASELINES]
 
-    def ckpt_for(dataset: str, subset: str) -> Callable[[str], Path]:
-        return lambda obj: find_checkpoint(checkpoints, obj, dataset, subset)
+    def ckpt_for(dataset: str, subset: str, seed: int, step: int | None = pretrain_steps) -> Callable[[str], Path]:
+        return lambda obj: find_checkpoint(checkpoints, obj, dataset, subset, step, seed)
+
+    def random_ckpt(dataset: str, subset: str, seed: int) -> Path | None:
+        for obj in objectives:
+            try:
+                return find_checkpoint(checkpoints, obj, dataset, subset, 0, seed)
+            except FileNotFoundError:
+                continue
+        return None
+
+    if config.pooling == "auto":
+        if experiment == "within":
+            headline = _choose_headline(data, datasets, objectives, ckpt_for, random_ckpt, cache, shots, seeds,
+                                        config, root_seed, out)
+        else:
+            headline = feature_choice.read_choice(out)
+        config = _dc.replace(config, pooling=headline)
+    poolings = [config.pooling] + ([p for p in POOLINGS if p != config.pooling] if feature_variants else [])
+    run_kw = dict(shots=shots, seeds=seeds, config=config, root_seed=root_seed, progress=progress)
+
+    def methods_for(pool: ex.EpisodePool, dataset: str, subset: str, seed: int, use: list[str],
+                    source_inputs: Callable[[], np.ndarray]) -> dict[str, ex.Method]:
+        ck = ckpt_for(dataset, subset, seed) if objectives else None
+        norm = source_normalizer(ck, objectives, None if objectives else source_inputs())
+        # Feature variants on the first pretraining seed only (the headline runs on every seed).
+        seed_poolings = poolings if seed == pretrain_seeds[0] else poolings[:1]
+        return build_methods(use, pool, ck, cache_dir=cache, poolings=seed_poolings, device=config.device,
+                             root_seed=root_seed, finetune=finetune, probes=probes, normalizer=norm,
+                             random_checkpoint=random_ckpt(dataset, subset, seed) if "random" in use else None,
+                             scratch_poolings=seed_poolings if scratch_variants else None)
+
+    def over_seeds(run_one: Callable[[int, list[str]], pd.DataFrame]) -> pd.DataFrame:
+        frames = []
+        for i, seed in enumerate(pretrain_seeds):
+            use = names if i == 0 else [n for n in names if n not in BASELINES_WITHOUT_PRETRAINING]
+            if use:
+                frames.append(run_one(seed, use).assign(pretrain_seed=seed))
+        first = frames[0]
+        fixed = first[first["method"].map(_family).isin(BASELINES_WITHOUT_PRETRAINING)]
+        frames += [fixed.assign(pretrain_seed=seed) for seed in pretrain_seeds[1:]]
+        return pd.concat(frames, ignore_index=True)
+
+    def train_rows(pool: ex.EpisodePool, classes: Sequence[int] | None = None) -> Callable[[], np.ndarray]:
+        def rows() -> np.ndarray:
+            keep = ~np.asarray(pool.is_test)
+            if classes is not None:
+                keep &= np.isin(np.asarray(pool.object_id), list(classes))
+            assert pool.inputs is not None
+            return pool.inputs[keep]
+        return rows
 
     frames, confusions = [], {}
     if experiment == "within":
         for ds in datasets:
             pool = load_pool(data, ds)
-            frames.append(ex.run_within(pool, build_methods(names, pool, ckpt_for(ds, "all"), **build_kw), **run_kw))
+            frames.append(over_seeds(lambda seed, use: ex.run_within(
+                pool, methods_for(pool, ds, "all", seed, use, train_rows(pool)), **run_kw)))
     elif experiment == "unseen":
         for ds in datasets:
             pool = load_pool(data, ds)
-            by_src = {src: build_methods(names, pool, ckpt_for(ds, src), **build_kw) for src in ("set1", "set2")}
-            frames.append(ex.run_unseen(pool, by_src, **run_kw))
+            frames.append(over_seeds(lambda seed, use: ex.run_unseen(pool, {
+                src: methods_for(pool, ds, src, seed, use, train_rows(pool, ex.OBJECT_SETS[ds][src]))
+                for src in ("set1", "set2")}, **run_kw)))
     elif experiment == "cross":
         for src in datasets:
             tgt = "ycb" if src == "props" else "props"
             pool = load_pool(data, tgt)
-            frames.append(ex.run_cross(src, pool, build_methods(names, pool, ckpt_for(src, "all"), **build_kw), **run_kw))
+            source_rows = lambda src=src: train_rows(load_pool(data, src))()  # noqa: E731 (only without checkpoints)
+            frames.append(over_seeds(lambda seed, use: ex.run_cross(
+                src, pool, methods_for(pool, src, "all", seed, use, source_rows), **run_kw)))
     elif experiment == "pose":
         pool = load_pool(data, "ycb")
-        frames.append(ex.run_pose(pool, build_methods(names, pool, ckpt_for("ycb", "all"), **build_kw),
-                                  confusions=confusions, **run_kw))
+
+        def pose_one(seed: int, use: list[str]) -> pd.DataFrame:
+            conf = confusions if seed == pretrain_seeds[0] else None
+            return ex.run_pose(pool, methods_for(pool, "ycb", "all", seed, use, train_rows(pool)),
+                               confusions=conf, **run_kw)
+
+        frames.append(over_seeds(pose_one))
     else:
         raise ValueError(f"unknown experiment {experiment!r}; valid: {', '.join(ex.EXPERIMENTS)}")
     results = pd.concat(frames, ignore_index=True)
@@ -295,6 +470,41 @@ def run_experiment(
     if confusions:
         ex.save_confusions(confusions, out / f"{experiment}_confusion.npz")
     return results, confusions
+
+
+def _choose_headline(data, datasets, objectives, ckpt_for, random_ckpt, cache, shots, seeds, config, root_seed, out) -> str:
+    """Chooses the headline pooling on validation carves of each dataset's training episodes (never test)."""
+    import pandas as pd
+
+    from cmtouch.evaluate import feature_choice
+    from cmtouch.evaluate.features import POOLINGS
+
+    if not objectives:
+        raise ValueError("pooling 'auto' needs at least one objective to choose the feature with")
+    frames = []
+    for ds in datasets:
+        pool = load_pool(data, ds)
+        assert pool.inputs is not None
+        ck = ckpt_for(ds, "all", 0)
+        by_pooling: dict[str, dict[str, np.ndarray]] = {p: {} for p in POOLINGS}
+        for obj in objectives:
+            path = ck(obj)
+            encoder = load_frozen_encoder(path)
+            for p in POOLINGS:
+                by_pooling[p][obj] = cached_features(encoder, path, pool.inputs, cache, pooling=p, device=config.device)
+        frames.append(feature_choice.validation_results(
+            pool, by_pooling, shots=list(shots), seeds=seeds, config=_replace_pooling(config), root_seed=root_seed))
+    validation = pd.concat(frames, ignore_index=True)
+    headline = feature_choice.choose(validation, POOLINGS)
+    feature_choice.write_choice(out, headline, validation)
+    print(f"headline episode feature (validation, never test): {headline}")
+    return headline
+
+
+def _replace_pooling(config: FewShotConfig) -> FewShotConfig:
+    import dataclasses as _dc
+
+    return _dc.replace(config, pooling="last")  # frozen features carry their pooling; the config's is unused
 
 
 def main(argv: list[str]) -> int:
@@ -328,10 +538,16 @@ def main(argv: list[str]) -> int:
     if needs_ckpt and args.checkpoints is None:
         print(f"cmtouch fewshot: --checkpoints is required for {', '.join(needs_ckpt)}", file=sys.stderr)
         return 2
-    results, confusions = run_experiment(
-        args.experiment, names, data=args.data, checkpoints=args.checkpoints, out=args.out,
-        datasets=args.dataset, shots=args.shots, seeds=args.seeds, config=config, cache=args.cache,
-        root_seed=args.root_seed, finetune=args.finetune, probes=args.probes, progress=args.progress)
+    try:
+        results, confusions = run_experiment(
+            args.experiment, names, data=args.data, checkpoints=args.checkpoints, out=args.out,
+            datasets=args.dataset, shots=args.shots, seeds=args.seeds, config=config, cache=args.cache,
+            root_seed=args.root_seed, finetune=args.finetune, probes=args.probes, progress=args.progress,
+            pretrain_steps=args.pretrain_steps, pretrain_seeds=args.pretrain_seeds,
+            feature_variants=args.feature_variants)
+    except (ValueError, FileNotFoundError, OSError) as e:  # bad data, checkpoint, output: one line, named
+        print(f"cmtouch fewshot: error: {e}", file=sys.stderr)
+        return 2
     print(f"wrote {args.out / f'{args.experiment}.csv'} ({len(results)} rows)")
     if args.report:
         from cmtouch.report import claims, radar, tables

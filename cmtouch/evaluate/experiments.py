@@ -61,7 +61,7 @@ OBJECT_SETS: dict[str, dict[str, tuple[int, ...]]] = splits.OBJECT_SETS
 
 RESULT_COLUMNS: tuple[str, ...] = (
     "experiment", "source", "target", "object", "method", "shot", "seed",
-    "accuracy", "n_classes", "n_train", "n_test", "steps", "note",
+    "accuracy", "n_classes", "n_train", "n_test", "steps", "note", "pretrain_seed",
 )
 
 
@@ -138,9 +138,11 @@ class TrainedEncoder:
     Attributes:
       make_encoder: returns a new module each call: a random init (scratch)
         or a copy of a pretrained encoder (fine-tune).
+      pooling: the episode feature it trains with (None: the config's).
     """
 
     make_encoder: Callable[[], nn.Module]
+    pooling: str | None = None
 
 
 Method = FrozenFeatures | TrainedEncoder | np.ndarray
@@ -187,6 +189,8 @@ def _run_one(
         return p.accuracy, p.predictions, 0, int(train_rows.size)
     if pool.inputs is None:
         raise ValueError(f"method {name!r} trains an encoder but pool {pool.name!r} has no touch inputs")
+    if method.pooling is not None:
+        config = dataclasses.replace(config, pooling=method.pooling)
     r = fewshot_encoder(method.make_encoder, pool.inputs[train_rows], y_train, pool.inputs[test_rows], y_test,
                         n_classes, config=config, seed=seed)
     return r.accuracy, r.predictions, r.steps, r.n_train
@@ -268,7 +272,8 @@ def run_task(
     ms = {name: _as_method(name, m) for name, m in methods.items()}
     if not ms:
         raise ValueError("no methods to evaluate")
-    base = dict(experiment=experiment, source=source, target=target, object=object_name, n_classes=classes.size)
+    base = dict(experiment=experiment, source=source, target=target, object=object_name, n_classes=classes.size,
+                pretrain_seed=0)
     records: list[dict] = []
     bar = None
     if progress:
@@ -321,8 +326,9 @@ def _class_rows(pool: EpisodePool, classes: Iterable[int]) -> np.ndarray:
     if absent:
         # A collection of a class subset (smoke preset, --classes): evaluate the
         # classes present; every result row records n_classes, so it shows.
-        warnings.warn(f"pool {pool.name!r} lacks classes {absent}: evaluating the "
-                      f"{len(set(classes)) - len(absent)} present", stacklevel=2)
+        # Expected for a subset collection: a note, not a warning (n_classes in every row says it too).
+        print(f"note: pool {pool.name!r} lacks classes {absent}: evaluating the "
+              f"{len(set(classes)) - len(absent)} present")
     return rows
 
 

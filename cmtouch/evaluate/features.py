@@ -4,13 +4,15 @@ The encoder is any ``nn.Module`` mapping touch input ``[B, T, 63]`` (concat of
 joint positions, joint velocities and summed fingertip forces, SPEC §1) to
 per-step features ``[B, T, F]``; this module never needs the concrete class.
 
-Pooling turns ``[T, F]`` into one vector per episode:
-* ``"last"`` (headline, SPEC §7): the output at the last step — the LSTM has
-  accumulated the whole episode there;
-* ``"mean"``: the mean over time (a reported variant).
+Pooling turns ``[T, F]`` into one vector per episode (SPEC §7, revised):
+* ``"last"``: the output at the last step (the paper's reading);
+* ``"mean"``: the mean over time;
+* ``"last+mean"``: their concatenation.
+All three are reported for every method; the headline is chosen once on a
+validation split of the training episodes (``cmtouch.evaluate.feature_choice``).
 
-The raw baseline is the mean and the max over time of the raw 63 inputs
-(126 numbers).
+Raw baselines (``RAW_FEATURES``): the mean and the max over time of the raw
+63 inputs (126 numbers), and the raw last step (63).
 
 Cache: one ``.npz`` per (checkpoint sha256, data fingerprint, pooling) under a
 cache directory; the key is also stored inside the file and checked on load,
@@ -32,7 +34,8 @@ from torch import nn
 from cmtouch.files import atomic_write_npz
 from cmtouch.models.touch import TOUCH_INPUT_DIM, TOUCH_KEYS, touch_input
 
-POOLINGS: tuple[str, ...] = ("last", "mean")
+POOLINGS: tuple[str, ...] = ("last", "mean", "last+mean")
+RAW_FEATURES: tuple[str, ...] = ("mean+max", "last")
 TOUCH_DIM = TOUCH_INPUT_DIM
 _CACHE_VERSION = 1
 
@@ -87,10 +90,11 @@ def pool(per_step: torch.Tensor, pooling: str) -> torch.Tensor:
 
     Args:
       per_step: encoder output.
-      pooling: ``"last"`` or ``"mean"``.
+      pooling: ``"last"``, ``"mean"`` or ``"last+mean"``.
 
     Returns:
-      ``[B, F]`` (differentiable, so the scratch / fine-tune paths share it).
+      ``[B, F]`` (``[B, 2F]`` for ``"last+mean"``; differentiable, so the
+      scratch / fine-tune paths share it).
     """
     if per_step.ndim != 3:
         raise ValueError(f"encoder output must be [B, T, F], got shape {tuple(per_step.shape)}")
@@ -98,6 +102,8 @@ def pool(per_step: torch.Tensor, pooling: str) -> torch.Tensor:
         return per_step[:, -1, :]
     if pooling == "mean":
         return per_step.mean(dim=1)
+    if pooling == "last+mean":
+        return torch.cat([per_step[:, -1, :], per_step.mean(dim=1)], dim=-1)
     raise ValueError(f"unknown pooling {pooling!r}; valid: {', '.join(POOLINGS)}")
 
 
@@ -148,16 +154,22 @@ def extract_features(
     return feats
 
 
-def raw_features(inputs: np.ndarray) -> np.ndarray:
-    """Raw baseline: mean and max over time of the raw inputs.
+def raw_features(inputs: np.ndarray, kind: str = "mean+max") -> np.ndarray:
+    """Raw baselines from the raw inputs, no encoder.
 
     Args:
       inputs: ``[N, T, D]`` touch inputs.
+      kind: ``"mean+max"`` (concat of the mean and the max over time) or
+        ``"last"`` (the last step's inputs, matching the encoders' last step).
 
     Returns:
-      float32 ``[N, 2D]`` = concat(mean_t, max_t).
+      float32 ``[N, 2D]`` or ``[N, D]``.
     """
     arr = _check_inputs(inputs).astype(np.float32, copy=False)
+    if kind == "last":
+        return np.ascontiguousarray(arr[:, -1, :])
+    if kind != "mean+max":
+        raise ValueError(f"unknown raw feature {kind!r}; valid: {', '.join(RAW_FEATURES)}")
     return np.concatenate([arr.mean(axis=1), arr.max(axis=1)], axis=1).astype(np.float32)
 
 

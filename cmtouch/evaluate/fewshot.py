@@ -30,7 +30,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from cmtouch.evaluate.features import extract_features, pool
+from cmtouch.evaluate.features import POOLINGS, extract_features, pool
+from cmtouch.models.init import paper_init_
 from cmtouch.models.runtime import configure_cpu
 
 
@@ -50,7 +51,7 @@ class FewShotConfig:
       patience: validation checks without improvement before stopping.
       refit: retrain on all shots for the chosen step count after early stopping.
       standardize: standardise features with training statistics.
-      pooling: ``"last"`` or ``"mean"`` for the encoder paths.
+      pooling: ``"last"``, ``"mean"`` or ``"last+mean"`` for the encoder paths.
       eval_batch_size: episodes per forward pass at test time.
       device: torch device.
       num_threads: CPU threads for torch (``torch.set_num_threads``, process-wide);
@@ -89,8 +90,8 @@ class FewShotConfig:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.num_threads < 0:
             raise ValueError(f"num_threads must be >= 0 (0 = torch's setting), got {self.num_threads}")
-        if self.pooling not in ("last", "mean"):
-            raise ValueError(f"unknown pooling {self.pooling!r}; valid: last, mean")
+        if self.pooling not in (*POOLINGS, "auto"):
+            raise ValueError(f"unknown pooling {self.pooling!r}; valid: {', '.join(POOLINGS)}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,7 +145,7 @@ def mlp_classifier(in_dim: int, n_classes: int, hidden: tuple[int, ...] = (256, 
         layers += [nn.Linear(d, h), nn.ReLU()]
         d = h
     layers.append(nn.Linear(d, n_classes))
-    return nn.Sequential(*layers)
+    return paper_init_(nn.Sequential(*layers))
 
 
 class EncoderClassifier(nn.Module):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import warnings
 
 import numpy as np
 import torch
@@ -127,7 +128,10 @@ def linear_probe(
         from sklearn.linear_model import LogisticRegression
 
         clf = LogisticRegression(C=c, max_iter=max_iter)
-        clf.fit(xtr, train_y)
+        with warnings.catch_warnings():
+            # At 1–2 shots every class has ~one sample: sklearn's note about it says nothing here.
+            warnings.filterwarnings("ignore", message="The number of unique classes is greater than 50%")
+            clf.fit(xtr, train_y)
         preds = clf.predict(xte).astype(np.int64)
     else:
         w, b = _torch_logreg(xtr, train_y, n_classes, c, max_iter)

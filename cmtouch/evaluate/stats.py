@@ -132,6 +132,22 @@ def verdict(ci_low: float, ci_high: float) -> str:
     return INCONCLUSIVE
 
 
+RUN_STRIDE = 1000  # run id = pretrain_seed × RUN_STRIDE + few-shot seed
+
+
+def with_run_ids(results: "pd.DataFrame") -> "pd.DataFrame":
+    """Results whose ``seed`` names the whole run: (pretraining seed, few-shot seed) → one id.
+
+    A run is the unit of replication: a pretrained checkpoint and one few-shot
+    draw on it. Tables take mean ± std over runs; claims resample runs as
+    clusters. Results without ``pretrain_seed`` (one pretraining seed) are unchanged.
+    """
+    if "pretrain_seed" not in results.columns:
+        return results
+    ps = results["pretrain_seed"].fillna(0).astype(int)
+    return results.assign(seed=ps * RUN_STRIDE + results["seed"].astype(int))
+
+
 def paired_bootstrap(
     a: Sequence[float] | np.ndarray,
     b: Sequence[float] | np.ndarray,
@@ -139,6 +155,7 @@ def paired_bootstrap(
     n_boot: int = 10_000,
     level: float = 0.95,
     seed: int = 0,
+    clusters: Sequence[object] | np.ndarray | None = None,
 ) -> BootstrapResult:
     """Percentile bootstrap CI of mean(a − b) over matched cells.
 
@@ -148,6 +165,9 @@ def paired_bootstrap(
       n_boot: bootstrap resamples.
       level: confidence level.
       seed: seed of the resampling (same seed, same interval).
+      clusters: optional cluster id per cell (e.g. the run: pretraining seed ×
+        few-shot seed); whole clusters are resampled, so cells that share a
+        checkpoint or a subset draw are not counted as independent.
 
     Returns:
       A ``BootstrapResult`` with the verdict by ``verdict``.
@@ -166,6 +186,23 @@ def paired_bootstrap(
     diff = a_arr - b_arr
     n = diff.size
     rng = np.random.default_rng(seed)
+    if clusters is not None:
+        ids = np.asarray(clusters)
+        if ids.shape[0] != n:
+            raise ValueError(f"paired_bootstrap: {ids.shape[0]} cluster ids for {n} cells")
+        _, inverse = np.unique(ids, return_inverse=True)
+        sums = np.bincount(inverse, weights=diff)
+        counts = np.bincount(inverse).astype(np.float64)
+        g = sums.size
+        means = np.empty(n_boot, dtype=np.float64)
+        chunk = max(1, min(n_boot, 2_000_000 // max(g, 1)))
+        for start in range(0, n_boot, chunk):
+            stop = min(n_boot, start + chunk)
+            idx = rng.integers(0, g, size=(stop - start, g))
+            means[start:stop] = sums[idx].sum(axis=1) / counts[idx].sum(axis=1)
+        alpha = (1.0 - level) / 2.0
+        lo, hi = (float(q) for q in np.quantile(means, [alpha, 1.0 - alpha]))
+        return BootstrapResult(float(diff.mean()), lo, hi, n, n_boot, level, verdict(lo, hi))
     # Chunked so 10k × many cells never builds a huge index matrix at once.
     means = np.empty(n_boot, dtype=np.float64)
     chunk = max(1, min(n_boot, 2_000_000 // max(n, 1)))

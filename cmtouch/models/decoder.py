@@ -14,6 +14,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from cmtouch.models.init import paper_init_
+
 PAPER_CHANNELS: tuple[int, ...] = (256, 128, 64, 32, 16)
 _LEAK = 0.2  # leaky ReLU slope: TF's tf.nn.leaky_relu default (the paper gives none)
 
@@ -48,6 +50,7 @@ class Decoder(nn.Module):
         ins = [chans[0], *chans[:-1]]
         self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, padding=1) for a, b in zip(ins, chans))
         self.out = nn.Conv2d(chans[-1], 3, 3, padding=1)
+        paper_init_(self)
         if self.channels_last:
             self.to(memory_format=torch.channels_last)
 

@@ -18,6 +18,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from cmtouch.models.init import paper_init_
+
 TOUCH_KEYS: tuple[str, ...] = (
     "shadowhand_motor/joints_pos",
     "shadowhand_motor/joints_vel",
@@ -166,6 +168,7 @@ class TouchEncoder(nn.Module):
         self.mlp = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
         self.latent_dim = widths[-1]
         self.lstm = nn.LSTM(self.latent_dim, self.latent_dim, batch_first=True)
+        paper_init_(self)
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
         """Encodes normalised touch sequences.

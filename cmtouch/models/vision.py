@@ -24,6 +24,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from cmtouch.models.init import paper_init_
+
 PAPER_CHANNELS: tuple[int, ...] = (8, 16, 32, 64)
 IMAGE_SIZE = 64
 
@@ -81,6 +83,7 @@ class VisionEncoder(nn.Module):
         for _ in channels:
             side = (side + 1) // 2  # max-pool 3×3 stride 2 padding 1
         self.out = nn.Linear(widths[-1] * side * side, int(latent_dim))
+        paper_init_(self)
         if self.channels_last:
             self.to(memory_format=torch.channels_last)
 

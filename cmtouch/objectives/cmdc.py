@@ -7,7 +7,13 @@ pairs per batch, class counts differ by at most one; for each pair we draw
 its class, then a vision anchor for which that class is possible, then a
 touch step uniformly among those at a distance in the interval. An interval
 no anchor can reach (e.g. [6–200] when T ≤ 6) is left out of the balance.
-Head: concat(v, x) → 256 ReLU → 256 ReLU → 5, softmax cross-entropy.
+Head: v ⊙ x (element-wise product) → 256 ReLU → 256 ReLU → 5, softmax
+cross-entropy. The paper says only "given (v, x) we run them through a
+two-layers MLP" and "we follow the same setting described in [Aytar et al.]";
+we read that setting as combining the two embeddings by element-wise product
+before the classifier. Measured (4 props × 3 episodes, batches 4 × 20, K = 5,
+paper init, 200 steps at lr 1e-4): concat 1.613 → 1.604 (−0.6 %), product
+1.609 → 1.497 (−6.9 %); concat stays near ln 5 where the product learns.
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from cmtouch.objectives.base import LatentBatch, Objective, require_vision
-from cmtouch.objectives.l3 import PairSet, mlp_head, pair_features
+from cmtouch.objectives.l3 import PairSet, mlp_head
 
 INTERVALS: tuple[tuple[int, int], ...] = ((0, 0), (1, 1), (2, 3), (4, 5), (6, 200))
 
@@ -81,11 +87,17 @@ def sample_cmdc_pairs(v_steps: torch.Tensor, T: int, generator: torch.Generator 
     return PairSet(v_index=anchor, x_seq=anchor // K, x_step=x_step, label=label)
 
 
+def pair_product(v: torch.Tensor, x: torch.Tensor, pairs: PairSet) -> torch.Tensor:
+    """v ⊙ x of every pair: [P, D]."""
+    dev = x.device
+    return v.reshape(-1, v.shape[-1])[pairs.v_index.to(dev)] * x[pairs.x_seq.to(dev), pairs.x_step.to(dev)]
+
+
 def cmdc_loss(head: nn.Module, v: torch.Tensor, x: torch.Tensor, pairs: PairSet) -> torch.Tensor:
     """Softmax cross-entropy of the distance classifier on ``pairs``.
 
     Args:
-      head: maps [P, 2D] → [P, 5] logits.
+      head: maps [P, D] (v ⊙ x) → [P, 5] logits.
       v: vision latents [B, K, D].
       x: touch latents [B, T, D].
       pairs: from ``sample_cmdc_pairs``.
@@ -93,7 +105,7 @@ def cmdc_loss(head: nn.Module, v: torch.Tensor, x: torch.Tensor, pairs: PairSet)
     Returns:
       Scalar mean cross-entropy.
     """
-    logits = head(pair_features(v, x, pairs))
+    logits = head(pair_product(v, x, pairs))
     return F.cross_entropy(logits, pairs.label.to(logits.device))
 
 
@@ -109,7 +121,7 @@ class CMDC(Objective):
 
     def __init__(self, latent_dim: int = 128, hidden: int = 256) -> None:
         super().__init__()
-        self.head = mlp_head(2 * latent_dim, hidden, len(INTERVALS))
+        self.head = mlp_head(latent_dim, hidden, len(INTERVALS))
 
     def forward(self, batch: LatentBatch, generator: torch.Generator | None = None) -> torch.Tensor:
         """Samples balanced pairs and returns the cross-entropy."""

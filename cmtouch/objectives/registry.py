@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from cmtouch.models.decoder import PAPER_CHANNELS as DECODER_CHANNELS
+from cmtouch.models.init import paper_init_
 from cmtouch.objectives.base import Objective
 from cmtouch.objectives.cmc import CMC
 from cmtouch.objectives.cmdc import CMDC
@@ -85,16 +86,20 @@ def get_objective(
       The objective module (``.name`` is canonical).
     """
     c = canonical_name(name)
+    objective: Objective
     if c == "l3":
-        return L3(latent_dim, head_hidden)
-    if c == "cmdc":
-        return CMDC(latent_dim, head_hidden)
-    if c == "tcn":
-        return TCN()
-    if c == "cmc":
-        return CMC()
-    if c == "cpc":
-        return CPC(latent_dim, CPC_OFFSETS, name="cpc")
-    if c == "cpc_h":
-        return CPC(latent_dim, CPC_H_OFFSETS, name="cpc_h")
-    return GEN(latent_dim, decoder_channels, channels_last=channels_last)
+        objective = L3(latent_dim, head_hidden)
+    elif c == "cmdc":
+        objective = CMDC(latent_dim, head_hidden)
+    elif c == "tcn":
+        objective = TCN()
+    elif c == "cmc":
+        objective = CMC()
+    elif c == "cpc":
+        objective = CPC(latent_dim, CPC_OFFSETS, name="cpc")
+    elif c == "cpc_h":
+        objective = CPC(latent_dim, CPC_H_OFFSETS, name="cpc_h")
+    else:
+        objective = GEN(latent_dim, decoder_channels, channels_last=channels_last)
+    paper_init_(objective)  # heads, predictors, decoder: the one init of cmtouch.models.init
+    return objective

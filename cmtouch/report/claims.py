@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cmtouch.evaluate.stats import CELL_KEYS, best_verdict, paired_bootstrap
+from cmtouch.evaluate.stats import CELL_KEYS, best_verdict, paired_bootstrap, with_run_ids
 from cmtouch.report.paper_numbers import CROSS_MODAL_PAPER_METHODS, paper_method_name
 from cmtouch.files import atomic_write_text
 
@@ -186,7 +186,8 @@ def evaluate_comparison(
       One dict per (A, B) pair: label, a, b, n_cells, mean_a, mean_b, diff,
       relative (diff / mean_b), ci_low, ci_high, verdict, note.
     """
-    df = results[results["experiment"].isin(comp.experiments)].dropna(subset=["accuracy"])
+    df = with_run_ids(results)
+    df = df[df["experiment"].isin(comp.experiments)].dropna(subset=["accuracy"])
     if comp.shots is not None:
         df = df[df["shot"].isin(comp.shots)]
     df = df.copy()
@@ -218,7 +219,9 @@ def evaluate_comparison(
         if cells.empty:
             out.append(dict(base, n_cells=0, verdict=NOT_TESTED, note="no matched cells"))
             continue
-        r = paired_bootstrap(cells["a"].to_numpy(), cells["b"].to_numpy(), n_boot=n_boot, seed=seed + i)
+        # Runs (pretraining seed × few-shot seed) are the clusters when the cells are keyed by them.
+        clusters = cells["seed"].to_numpy() if "seed" in keys else None
+        r = paired_bootstrap(cells["a"].to_numpy(), cells["b"].to_numpy(), n_boot=n_boot, seed=seed + i, clusters=clusters)
         mean_b = float(cells["b"].mean())
         out.append(dict(base, n_cells=r.n_cells, mean_a=float(cells["a"].mean()), mean_b=mean_b, diff=r.mean_diff,
                         relative=r.mean_diff / mean_b if mean_b > 0 else np.nan, ci_low=r.ci_low, ci_high=r.ci_high,
@@ -296,3 +299,65 @@ def write_findings(results: pd.DataFrame, out_dir: str | os.PathLike[str], *, n_
         "details": atomic_write_text(out / "findings_details.csv", details.to_csv(index=False)),
         "md": atomic_write_text(out / "findings.md", findings_markdown(summary, details)),
     }
+
+
+# ----------------------------------------------------------------------------- does pretraining learn?
+
+_PROPS = (("target", ("props:all",)),)
+
+
+def learning_checks(results: pd.DataFrame, best: str | None, *, n_boot: int = 10_000, seed: int = 0) -> pd.DataFrame:
+    """The question before the paper's claims: do the frozen pretrained features beat the baselines?
+
+    On props-within (paired cells over runs = pretraining × few-shot seeds, resampled as clusters):
+    the best objective (``best``, chosen on the validation carve, never on test) against raw features
+    and against the frozen random encoder at 1 and at 5 shots; and each objective against the random
+    encoder over all shots ("the mean over shots").
+
+    Returns:
+      One row per comparison (the columns of ``findings``' details, plus ``check``).
+    """
+    rows = []
+    if best is not None:
+        for k in (1, 5):
+            for base in ("raw", "random-frozen"):
+                comp = Comparison(f"best objective ({best}) vs {base}, props within, {k} shot", ("within",),
+                                  Side((best,), filters=_PROPS), Side((base,), filters=_PROPS), shots=(k,))
+                rows += [dict(check=f"best vs {base} @{k}", **r) for r in evaluate_comparison(results, comp, n_boot=n_boot, seed=seed + k)]
+    comp = Comparison("each objective vs the frozen random encoder, props within, all shots", ("within",),
+                      Side((CROSS_MODAL,), each=True, filters=_PROPS), Side(("random-frozen",), filters=_PROPS))
+    rows += [dict(check="objective vs random", **r) for r in evaluate_comparison(results, comp, n_boot=n_boot, seed=seed + 7)]
+    return pd.DataFrame(rows)
+
+
+def learning_checks_markdown(checks: pd.DataFrame, best: str | None) -> str:
+    """Markdown of ``learning_checks`` with the two goals' verdicts in words."""
+    lines = ["## Does pretraining learn? (props within, frozen features)", ""]
+    if checks.empty:
+        return "\n".join(lines + ["no within results", ""])
+    beats = checks[checks["check"] == "objective vs random"]
+    n_conf = int((beats["verdict"] == "confirmed").sum())
+    lines.append(f"- objectives above the frozen random encoder (mean over shots, CI above 0): **{n_conf} of {len(beats)}** "
+                 f"(goal: at least 4)")
+    if best is not None:
+        top = checks[checks["check"].str.startswith("best vs")]
+        ok = bool(len(top)) and bool((top["verdict"] == "confirmed").all())
+        lines.append(f"- the best objective on validation, **{best}**, above raw and the random encoder at 1 and 5 shots: "
+                     f"**{'yes' if ok else 'no'}** ({', '.join(f'{r.check}: {r.verdict}' for r in top.itertuples())})")
+    lines += ["", "| check | A | B | cells | A % | B % | A − B [95% CI] | verdict |", "|---|---|---|---|---|---|---|---|"]
+    for r in checks.itertuples():
+        if r.verdict == NOT_TESTED:
+            lines.append(f"| {r.check} | {r.a} | {r.b} | 0 | | | {r.note} | {r.verdict} |")
+            continue
+        lines.append(f"| {r.check} | {r.a} | {r.b} | {r.n_cells} | {r.mean_a * 100:.1f} | {r.mean_b * 100:.1f} | "
+                     f"{r.diff * 100:+.1f} [{r.ci_low * 100:+.1f}, {r.ci_high * 100:+.1f}] | {r.verdict} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_learning_checks(results: pd.DataFrame, out_dir: str | os.PathLike[str], best: str | None, *,
+                          n_boot: int = 10_000, seed: int = 0) -> dict[str, Path]:
+    """Writes ``learning_checks.csv`` and ``learning_checks.md``."""
+    checks = learning_checks(results, best, n_boot=n_boot, seed=seed)
+    out = Path(out_dir)
+    return {"csv": atomic_write_text(out / "learning_checks.csv", checks.to_csv(index=False)),
+            "md": atomic_write_text(out / "learning_checks.md", learning_checks_markdown(checks, best))}

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -27,6 +28,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from cmtouch.report.paper_numbers import YCB_OBJECT_COLUMNS  # noqa: E402
+from cmtouch.evaluate.stats import with_run_ids  # noqa: E402
 from cmtouch.files import atomic_write_text, save_figure  # noqa: E402
 from cmtouch.report.tables import display_name, order_methods  # noqa: E402
 
@@ -127,7 +129,8 @@ def accuracy_curves(
     Raises:
       ValueError: no results for the experiment.
     """
-    df = results[results["experiment"] == experiment].dropna(subset=["accuracy"])
+    df = with_run_ids(results)  # runs = pretraining seed × few-shot seed
+    df = df[df["experiment"] == experiment].dropna(subset=["accuracy"])
     if df.empty:
         raise ValueError(f"accuracy_curves: no results for experiment {experiment!r}")
     if experiment == "pose":
@@ -155,8 +158,10 @@ def accuracy_curves(
         ax.set_title(f"{src} → {tgt}", fontsize=10)
         ax.grid(alpha=0.3)
     axes[0][-1].legend(fontsize=7, loc="lower right")
-    fig.suptitle(f"Few-shot accuracy: {experiment} (mean ± std over seeds)")
-    fig.tight_layout()
+    fig.suptitle(f"Few-shot accuracy: {experiment} (mean ± std over runs)")
+    with warnings.catch_warnings():  # many methods: the legend can crowd one panel; the layout is still fine
+        warnings.filterwarnings("ignore", message="Tight layout not applied")
+        fig.tight_layout()
     return save_figure(fig, stem)
 
 

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from cmtouch.evaluate.stats import with_run_ids
 from cmtouch.files import atomic_write_text
 from cmtouch.report.paper_numbers import (
     PAPER_METHODS,
@@ -124,7 +125,7 @@ def _cell_from(acc: pd.Series, notes: pd.Series) -> Cell:
 
 
 def _select(results: pd.DataFrame, experiment: str, source: str, target: str) -> pd.DataFrame:
-    r = results
+    r = with_run_ids(results)  # mean ± std over runs (pretraining seed × few-shot seed)
     return r[(r["experiment"] == experiment) & (r["source"] == source) & (r["target"] == target)]
 
 
@@ -199,7 +200,24 @@ def _methods_in(results: pd.DataFrame, experiment: str, methods: Sequence[str] |
     if methods is not None:
         return tuple(methods)
     have = results.loc[results["experiment"] == experiment, "method"].unique().tolist()
-    return tuple(order_methods(have))
+    # Feature variants (``cmc@last``) have their own table; the main tables show the headline feature.
+    return tuple(order_methods([m for m in have if "@" not in m]))
+
+
+def feature_variants_table(results: pd.DataFrame, shots: Sequence[int] = PAPER_SHOTS, headline: str | None = None) -> Table:
+    """Every method under every episode feature (within experiment): blocks Props | YCB.
+
+    Rows are ``<method>`` (the headline feature) and ``<method>@<pooling>``
+    (``raw@last`` = the raw last step), grouped by method.
+    """
+    have = results.loc[results["experiment"] == "within", "method"].unique().tolist()
+    base = order_methods(dict.fromkeys(m.split("@", 1)[0] for m in have))
+    rows = tuple(m for b in base for m in sorted((m for m in have if m.split("@", 1)[0] == b), key=lambda m: ("@" in m, m)))
+    blocks = tuple(shot_block(results, title, "within", f"{ds}:all", f"{ds}:all", rows, shots)
+                   for title, ds in (("Props", "props"), ("YCB", "ycb")))
+    say = f"plain names = the headline feature ({headline}, chosen on validation episodes)" if headline else "plain names = the headline feature"
+    return Table("feature_variants", f"Episode features: last step, mean over steps, both ({say}); accuracy %, mean ± std over runs.",
+                 rows, blocks)
 
 
 def main_table(results: pd.DataFrame, methods: Sequence[str] | None = None, shots: Sequence[int] = PAPER_SHOTS) -> Table:
@@ -350,8 +368,10 @@ def compare_with_paper(results: pd.DataFrame, shots: Sequence[int] = PAPER_SHOTS
     """Every cell of supplement Tables 1–4: paper vs ours (in %), difference ours − paper.
 
     A paper row is matched to the results' method whose ``paper_method_name``
-    equals it. Our "mean" is over the shots we have for every method; when that
-    is fewer than the paper's seven, the note says so.
+    equals it. Means are compared like for like: when we ran fewer shots than
+    the paper's seven, the "mean" row holds the paper's mean and ours over the
+    shots *both* ran (the column and the note say which), never the paper's
+    1…100 mean against ours over 1/5/20.
 
     Returns:
       DataFrame: table, block, method, column, paper, ours, ours_std, n_seeds, diff, note.
@@ -371,21 +391,32 @@ def compare_with_paper(results: pd.DataFrame, shots: Sequence[int] = PAPER_SHOTS
         else:
             block = pose_object_table(results, pb.shot, methods).blocks[0] if methods else None
             ours_cols = {c: c for c in pb.columns}
+        shot_cols = [c for c in pb.columns if c != "mean"]
+        both = [c for c in shot_cols if c in ours_cols] if pb.shot is None else []
         for p in PAPER_METHODS:
             for j, col in enumerate(pb.columns):
                 paper = pb.values[p][j]
                 cell = None
                 note = NOT_RUN
+                column = col
                 if block is not None and p in by_paper:
-                    if col in ours_cols:
+                    if col == "mean" and pb.shot is None and len(both) < len(shot_cols):
+                        # Like for like: both means over the shots both ran.
+                        column = f"mean ({','.join(both)})" if both else "mean"
+                        vals = [block.cells[(by_paper[p], c)] for c in both]
+                        if both and all(v.value is not None for v in vals):
+                            paper = float(np.mean([pb.values[p][pb.columns.index(c)] for c in both]))
+                            cell = Cell(float(np.mean([v.value for v in vals])), None, min(v.n for v in vals))
+                            note = f"means over the shots both ran ({','.join(both)}); the paper's 1…100 mean is {pb.values[p][j]:.1f}"
+                        else:
+                            note = "n/a: no shot count both ran has results"
+                    elif col in ours_cols:
                         cell = block.cells[(by_paper[p], ours_cols[col])]
                         note = cell.note
                     else:
                         note = f"n/a: {col} shots not evaluated"
-                if cell is not None and cell.value is not None and col == "mean" and ours_cols.get(col) != "mean":
-                    note = f"ours is {ours_cols[col]}"
                 ours = None if cell is None else cell.value
-                rows.append(dict(table=pb.table, block=pb.title, method=p, column=col, paper=paper, ours=ours,
+                rows.append(dict(table=pb.table, block=pb.title, method=p, column=column, paper=paper, ours=ours,
                                  ours_std=None if cell is None else cell.std, n_seeds=0 if cell is None else cell.n,
                                  diff=None if ours is None else ours - paper, note=note))
     return pd.DataFrame(rows)
@@ -401,8 +432,13 @@ def comparison_markdown(comp: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _has_values(table: Table) -> bool:
+    return any(c.value is not None for b in table.blocks for c in b.cells.values())
+
+
 def write_all(results: pd.DataFrame, out_dir: str | os.PathLike[str], shots: Sequence[int] = PAPER_SHOTS,
-              pose_shots: Sequence[int] | None = None, pose_object_shot: int = 10) -> dict[str, dict[str, Path]]:
+              pose_shots: Sequence[int] | None = None, pose_object_shot: int | None = 10,
+              headline: str | None = None) -> dict[str, dict[str, Path]]:
     """Writes every table whose experiment has results, plus the paper comparison.
 
     Args:
@@ -411,22 +447,38 @@ def write_all(results: pd.DataFrame, out_dir: str | os.PathLike[str], shots: Seq
       shots: columns of the classification tables.
       pose_shots: columns of the pose table (None: ``shots``); presets whose pose
         experiment has fewer train episodes per pose than the others use it.
-      pose_object_shot: shot of the per-object pose table (the paper's 10).
+      pose_object_shot: shot of the per-object pose table (the paper's 10;
+        None: the largest pose shot run).
+      headline: the headline episode feature (named in the feature-variants table).
 
     Returns:
       table name → kind → path.
+
+    Raises:
+      ValueError: a table would hold no value at all (every cell n/a): that is a
+        pipeline failure (e.g. a shot count the preset never ran), not an output.
     """
     pose_shots = list(shots) if pose_shots is None else list(pose_shots)
     have = set(results["experiment"].unique())
     tables: list[Table] = []
     if "within" in have:
         tables.append(main_table(results, shots=shots))
+        if results.loc[results["experiment"] == "within", "method"].str.contains("@").any():
+            tables.append(feature_variants_table(results, shots, headline))
     if "unseen" in have:
         tables += [supplement_table(results, 1, shots=shots), supplement_table(results, 2, shots=shots)]
     if "cross" in have:
         tables.append(supplement_table(results, 3, shots=shots))
     if "pose" in have:
+        run_shots = sorted(results.loc[results["experiment"] == "pose", "shot"].unique().tolist())
+        if pose_object_shot is None:
+            pose_object_shot = int(run_shots[-1])
+        if pose_object_shot not in run_shots:
+            raise ValueError(f"pose_object_shot {pose_object_shot} was not run (pose shots: {run_shots})")
         tables += [pose_table(results, shots=pose_shots), pose_object_table(results, pose_object_shot)]
+    empty = [t.name for t in tables if not _has_values(t)]
+    if empty:
+        raise ValueError(f"tables {empty} would hold no value (every cell n/a); check the shots and methods asked for")
     written = {t.name: write_table(t, out_dir) for t in tables}
     comp = compare_with_paper(results, sorted(set(shots) | set(pose_shots)))
     out = Path(out_dir)

@@ -1,0 +1,174 @@
+"""The pretraining-compute curve: few-shot accuracy of frozen features against pretraining steps.
+
+For each objective, the kept checkpoints of its ``<dataset>-all`` runs
+(``PretrainConfig.keep_steps``: step 0 is the untrained encoder, the frozen
+random baseline with the very init the objective started from, then
+log-spaced steps up to the preset's budget) are evaluated like the within
+experiment (same subsets, classifier seeds and recipe, the headline episode
+feature), on every pretraining seed. Raw features and scratch, from the within
+experiment, are the reference lines. The figure and CSV land under
+``figures/<preset>/``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from cmtouch.evaluate import experiments as ex
+from cmtouch.evaluate.cli import load_frozen_encoder, load_pool, run_dir
+from cmtouch.evaluate.features import cached_features
+from cmtouch.evaluate.fewshot import FewShotConfig
+from cmtouch.files import atomic_write_text
+
+
+def log_spaced_steps(total: int, n: int = 5) -> tuple[int, ...]:
+    """0 plus ``n - 1`` roughly log-spaced steps ending at ``total`` (e.g. 2000, 5 → 0, 60, 250, 1000, 2000)."""
+    if total < 1 or n < 2:
+        raise ValueError(f"need total >= 1 and n >= 2, got {total}, {n}")
+    inner = np.geomspace(max(1.0, total / 2 ** (2 * (n - 2))), total, n - 1)
+    steps = sorted({0, *(int(round(s)) for s in inner), int(total)})
+    return tuple(steps)
+
+
+def curve_results(
+    data: Path,
+    checkpoints: Path,
+    objectives: Sequence[str],
+    *,
+    datasets: Sequence[str] = ex.DATASETS,
+    pretrain_seeds: Sequence[int] = (0,),
+    shots: Sequence[int] = (1, 5, 20),
+    seeds: int = 3,
+    config: FewShotConfig = FewShotConfig(),
+    cache: Path,
+    root_seed: int = 0,
+    progress: bool = False,
+) -> pd.DataFrame:
+    """Within-experiment accuracy of every kept checkpoint.
+
+    Returns:
+      Tidy results (``RESULT_COLUMNS``) with ``pretrain_step`` and
+      ``pretrain_seed``; identical features (step 0 shares one init across
+      objectives) are classified once and their rows copied.
+    """
+    from tqdm.auto import tqdm
+
+    from cmtouch.train import list_checkpoints
+
+    frames = []
+    bar = tqdm(total=len(datasets) * len(pretrain_seeds) * len(objectives), desc="compute curve (runs)",
+               disable=not progress)
+    for ds in datasets:
+        pool = load_pool(data, ds)
+        assert pool.inputs is not None
+        for seed in pretrain_seeds:
+            done: dict[str, pd.DataFrame] = {}
+            for obj in objectives:
+                kept = list_checkpoints(run_dir(checkpoints, obj, ds, "all", seed))
+                if not kept:
+                    raise FileNotFoundError(f"compute curve: no checkpoints of {obj} {ds}:all seed {seed}")
+                for step, path in kept:
+                    feats = cached_features(load_frozen_encoder(path), path, pool.inputs, cache,
+                                            pooling=config.pooling, device=config.device)
+                    key = hashlib.sha256(np.ascontiguousarray(feats).tobytes()).hexdigest()
+                    if key not in done:
+                        done[key] = ex.run_within(pool, {"m": ex.FrozenFeatures(feats)}, shots=shots, seeds=seeds,
+                                                  config=config, root_seed=root_seed)
+                    frames.append(done[key].assign(method=obj, pretrain_step=step, pretrain_seed=seed))
+                bar.update(1)
+    bar.close()
+    return pd.concat(frames, ignore_index=True)
+
+
+def summarize(curve: pd.DataFrame) -> pd.DataFrame:
+    """Mean, std and a 95 % t-interval over runs (pretraining × few-shot seeds) per point."""
+    from scipy import stats as st
+
+    g = curve.dropna(subset=["accuracy"]).groupby(["target", "method", "pretrain_step", "shot"])["accuracy"]
+    out = g.agg(mean="mean", std="std", n="count").reset_index()
+    half = st.t.ppf(0.975, np.maximum(out["n"] - 1, 1)) * out["std"].fillna(0) / np.sqrt(out["n"])
+    return out.assign(ci_low=out["mean"] - half, ci_high=out["mean"] + half)
+
+
+def reference_lines(within: pd.DataFrame, methods: Sequence[str] = ("raw", "scratch")) -> pd.DataFrame:
+    """Mean accuracy of the reference methods per (target, shot) from the within results."""
+    w = within[(within["experiment"] == "within") & within["method"].isin(methods)].dropna(subset=["accuracy"])
+    return w.groupby(["target", "method", "shot"])["accuracy"].mean().reset_index()
+
+
+def plot(summary: pd.DataFrame, references: pd.DataFrame, stem: str | os.PathLike[str], title: str = "") -> list[Path]:
+    """One panel per (dataset, shot): accuracy vs pretraining steps per objective, bands = 95 % CI over runs."""
+    import matplotlib.pyplot as plt
+
+    from cmtouch.files import save_figure
+    from cmtouch.report.tables import display_name
+
+    targets = sorted(summary["target"].unique())
+    shots = sorted(summary["shot"].unique())
+    fig, axes = plt.subplots(len(targets), len(shots), figsize=(3.6 * len(shots), 2.9 * len(targets)), squeeze=False)
+    colours = plt.get_cmap("tab10")
+    methods = list(dict.fromkeys(summary["method"]))
+    for i, tgt in enumerate(targets):
+        for j, k in enumerate(shots):
+            ax = axes[i][j]
+            for c, m in enumerate(methods):
+                d = summary[(summary["target"] == tgt) & (summary["shot"] == k) & (summary["method"] == m)].sort_values("pretrain_step")
+                if d.empty:
+                    continue
+                x = d["pretrain_step"].clip(lower=0) + 1  # log axis: step 0 is drawn at 1
+                ax.plot(x, d["mean"] * 100, "o-", ms=3, lw=1.2, color=colours(c % 10), label=display_name(m))
+                ax.fill_between(x, d["ci_low"] * 100, d["ci_high"] * 100, color=colours(c % 10), alpha=0.12, lw=0)
+            for m, style in (("raw", "--"), ("scratch", ":")):
+                r = references[(references["target"] == tgt) & (references["shot"] == k) & (references["method"] == m)]
+                if not r.empty:
+                    ax.axhline(float(r["accuracy"].iloc[0]) * 100, ls=style, c="k", lw=1, label=m)
+            ax.set_xscale("log")
+            ax.set_title(f"{tgt} · {k}-shot", fontsize=9)
+            ax.set_xlabel("pretraining steps + 1", fontsize=8)
+            ax.set_ylabel("accuracy %", fontsize=8)
+            ax.tick_params(labelsize=7)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="center right", fontsize=7, frameon=False)
+    fig.suptitle(title or "Frozen-feature few-shot accuracy against pretraining compute (step 0 = frozen random init)", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 0.87, 0.96))
+    return save_figure(fig, stem)
+
+
+def write(curve: pd.DataFrame, summary: pd.DataFrame, out_dir: str | os.PathLike[str]) -> dict[str, Path]:
+    """Writes ``compute_curve.csv`` (every run) and ``compute_curve_summary.csv``."""
+    out = Path(out_dir)
+    return {"runs": atomic_write_text(out / "compute_curve.csv", curve.to_csv(index=False)),
+            "summary": atomic_write_text(out / "compute_curve_summary.csv", summary.to_csv(index=False))}
+
+
+def tsne_figure(features: dict[str, np.ndarray], labels: np.ndarray, stem: str | os.PathLike[str], seed: int = 0) -> list[Path]:
+    """t-SNE (scikit-learn) of episode features, one panel per encoder, coloured by class.
+
+    Args:
+      features: panel title → ``[N, F]`` features of the same episodes.
+      labels: ``[N]`` class ids.
+      stem: output path without extension.
+      seed: t-SNE seed.
+    """
+    import matplotlib.pyplot as plt
+    from sklearn.manifold import TSNE
+    from sklearn.preprocessing import StandardScaler
+
+    from cmtouch.files import save_figure
+
+    fig, axes = plt.subplots(1, len(features), figsize=(4.2 * len(features), 4), squeeze=False)
+    for ax, (title, f) in zip(axes[0], features.items()):
+        z = TSNE(n_components=2, init="pca", random_state=seed, perplexity=min(30.0, max(5.0, len(f) / 10))).fit_transform(
+            StandardScaler().fit_transform(f))
+        ax.scatter(z[:, 0], z[:, 1], c=labels, cmap="nipy_spectral", s=6, alpha=0.8)
+        ax.set_title(title, fontsize=9)
+        ax.set_xticks([]); ax.set_yticks([])  # noqa: E702
+    fig.suptitle("t-SNE of test-episode features, coloured by class", fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, stem)
