@@ -362,25 +362,79 @@ def _ray_task(config: CollectConfig, policy: str, class_id: int, k: int) -> Epis
     return _RAY_WORKERS[key].result(class_id, k)
 
 
+#: Ray's switch for a single-machine instance: with it off, every Ray process
+#: (GCS, raylet, workers) advertises and listens on 127.0.0.1 instead of the
+#: machine's network address (``ray._private.ray_constants.ENABLE_RAY_CLUSTER``).
+RAY_LOCAL_ONLY_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+_RAY_TOKEN_ENVS = ("RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH")
+_RAY_LOCAL_TOKEN: list[str] = []  # One per process: Ray's token loader keeps the first it reads.
+
+
+def _is_loopback(address: str) -> bool:
+    host = address.split("://")[-1].rsplit(":", 1)[0].strip("[]")
+    return host in ("localhost", "::1") or host.startswith("127.")
+
+
 class _RayExecutor:
-    """Ray tasks on the cluster at ``RAY_ADDRESS``, else on a local instance."""
+    """Ray tasks on the cluster at ``RAY_ADDRESS``, else on a private local instance.
+
+    Without ``RAY_ADDRESS`` a fresh Ray instance is started for this
+    collection and stopped with it (``address="local"``: an instance that
+    ``ray start`` left running is not joined). It is bound to loopback (Ray's
+    local-only mode, :data:`RAY_LOCAL_ONLY_ENV` = 0, node address
+    127.0.0.1) and, since Ray 2.61 requires token authentication, given a
+    token: the one the environment names (``RAY_AUTH_TOKEN``,
+    ``RAY_AUTH_TOKEN_PATH``, or ``~/.ray/auth_token``), else a fresh random
+    one held in this process's environment only (nothing is written to
+    ``$HOME``). A ``RAY_ADDRESS`` on loopback (``ray start --head
+    --node-ip-address=127.0.0.1`` in local-only mode, README "Scale-out")
+    gets the local-only mode too, so the driver connects to 127.0.0.1 rather
+    than to the machine's network address.
+    """
 
     def __init__(self, config: CollectConfig, policy: str, workers: int | None):
+        self.started = False
+        self._saved_env: dict[str, str | None] = {}
+        address = os.environ.get("RAY_ADDRESS") or None
+        local = address is None or _is_loopback(address)
+        if local:
+            self._setenv(RAY_LOCAL_ONLY_ENV, "0")
+        if address is None and not any(os.environ.get(k) for k in _RAY_TOKEN_ENVS) \
+                and not os.path.isfile(os.path.expanduser("~/.ray/auth_token")):
+            import secrets
+
+            if not _RAY_LOCAL_TOKEN:
+                _RAY_LOCAL_TOKEN.append(secrets.token_hex(32))
+            self._setenv("RAY_AUTH_TOKEN", _RAY_LOCAL_TOKEN[0])
         import ray
 
         self.ray = ray
-        self.started = False
-        if not ray.is_initialized():
-            address = os.environ.get("RAY_ADDRESS") or None
-            kwargs: dict[str, Any] = {"address": address, "include_dashboard": False, "log_to_driver": True}
-            if address is None:
-                kwargs["num_cpus"] = workers or os.cpu_count() or 1
-            ray.init(**kwargs)
-            self.started = True
-        self.workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
-        self.task = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
-        self.config_ref = ray.put(config)
-        self.policy = policy
+        if local:  # Read at call time by ray._private.services; also right if ray was imported earlier.
+            from ray._private import ray_constants
+
+            self._saved_cluster = ray_constants.ENABLE_RAY_CLUSTER
+            ray_constants.ENABLE_RAY_CLUSTER = False
+        try:
+            if not ray.is_initialized():
+                kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
+                if address is None:
+                    kwargs.update(address="local", num_cpus=workers or os.cpu_count() or 1,
+                                  _node_ip_address="127.0.0.1")
+                else:
+                    kwargs["address"] = address
+                ray.init(**kwargs)
+                self.started = True
+            self.workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+            self.task = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
+            self.config_ref = ray.put(config)
+            self.policy = policy
+        except BaseException:
+            self.close()
+            raise
+
+    def _setenv(self, key: str, value: str) -> None:
+        self._saved_env.setdefault(key, os.environ.get(key))
+        os.environ[key] = value
 
     def map(self, tasks: Sequence[tuple[int, int]]) -> Iterator[EpisodeResult]:
         submit = lambda t: self.task.remote(self.config_ref, self.policy, *t)
@@ -389,6 +443,18 @@ class _RayExecutor:
     def close(self) -> None:
         if self.started:
             self.ray.shutdown()
+            self.started = False
+        if hasattr(self, "_saved_cluster"):
+            from ray._private import ray_constants
+
+            ray_constants.ENABLE_RAY_CLUSTER = self._saved_cluster
+            del self._saved_cluster
+        for key, value in self._saved_env.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+        self._saved_env = {}
 
 
 def _make_executor(config: CollectConfig, policy: str, n_tasks: int):
@@ -525,7 +591,7 @@ def collect(config: CollectConfig, out_dir: str | os.PathLike[str], progress: bo
     """
     out_dir = os.fspath(out_dir)
     if config.executor == "ray" and importlib.util.find_spec("ray") is None:
-        raise CollectError("--executor ray needs the 'ray' package (pip install 'ray>=2.9'); or use --executor local")
+        raise CollectError("--executor ray needs the 'ray' package (pip install -e '.[ray]'); or use --executor local")
     policy, fingerprint = _resolve_policy(config)
     os.makedirs(out_dir, exist_ok=True)
     _refuse_foreign(out_dir)  # Before the lock file lands in someone else's directory.

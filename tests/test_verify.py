@@ -1,0 +1,169 @@
+"""``make verify``'s comparison (cmtouch/report/verify.py), on copies of the committed smoke record."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+from pathlib import Path
+
+import pytest
+
+from cmtouch.report import verify
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "figures" / "smoke"
+COMPARED = ("collect_contact_stats_*.csv", "tables/*_cells.csv", "tables/findings.csv")
+
+
+@pytest.fixture()
+def rerun(tmp_path: Path) -> Path:
+    """A copy of the compared files of figures/smoke (what a bit-identical rerun would write)."""
+    out = tmp_path / "rerun"
+    for pattern in COMPARED:
+        for p in SMOKE.glob(pattern):
+            dest = out / p.relative_to(SMOKE)
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(p, dest)
+    return out
+
+
+def _edit(path: Path, where: dict[str, str], column: str, value) -> dict[str, str]:
+    """Sets ``column`` of the first row matching ``where``; returns the row as it was."""
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        rows, fields = list(reader), reader.fieldnames
+    assert fields is not None
+    for row in rows:
+        if all(row[k] == v for k, v in where.items()):
+            old = dict(row)
+            row[column] = str(value)
+            break
+    else:
+        raise AssertionError(f"no row {where} in {path}")
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields, lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+    return old
+
+
+def _by_name(results) -> dict[str, verify.TableResult]:
+    return {r.name: r for r in results}
+
+
+def test_a_directory_matches_itself(rerun: Path, capsys) -> None:
+    results = verify.compare_dirs(SMOKE, SMOKE)
+    assert results and all(r.ok for r in results)
+    names = {r.name for r in results}
+    assert {"collect_contact_stats_props.csv", "tables/fewshot_main_cells.csv", "tables/findings.csv"} <= names
+    cells = _by_name(results)["tables/fewshot_main_cells.csv"]
+    assert cells.matched == sum(1 for _ in open(SMOKE / "tables" / "fewshot_main_cells.csv")) - 1
+    # The CLI, on a copy: exit 0, every table named.
+    assert verify.main(["--preset", "smoke", "--compare-only", str(rerun), "--reference-artifacts", str(rerun)]) == 0
+    out = capsys.readouterr().out
+    assert "MISMATCH" not in out and "MATCH         tables/findings.csv: 7/7" in out
+
+
+def test_a_cell_moved_beyond_its_ci_is_named(rerun: Path, capsys) -> None:
+    cells = rerun / "tables" / "fewshot_main_cells.csv"
+    row = {"block": "Props", "method": "CM-CPC", "column": "2"}   # 68.75 ± 8.84 over 2 seeds: tolerance 17.7
+    old = _edit(cells, row, "mean", 68.75 + 10)                   # within: 2·sqrt(2·8.84²/2) = 17.7 > 10
+    assert _by_name(verify.compare_dirs(SMOKE, rerun))["tables/fewshot_main_cells.csv"].ok
+    _edit(cells, row, "mean", float(old["mean"]) + 25)            # beyond
+    r = _by_name(verify.compare_dirs(SMOKE, rerun))["tables/fewshot_main_cells.csv"]
+    assert not r.ok and len(r.mismatches) == 1
+    assert "Props / CM-CPC / column 2" in r.mismatches[0] and "93.75" in r.mismatches[0]
+    assert verify.main(["--preset", "smoke", "--compare-only", str(rerun), "--reference-artifacts", str(rerun)]) == 1
+    out = capsys.readouterr().out
+    assert "MISMATCH      tables/fewshot_main_cells.csv" in out and "Props / CM-CPC / column 2" in out
+    assert "mismatched: tables/fewshot_main_cells.csv" in out
+
+
+def test_one_seed_cells_use_the_floor(rerun: Path) -> None:
+    cells = rerun / "tables" / "supplement_table1_cells.csv"     # one seed a cell: std 0
+    row = {"block": "Props: set1 → set2", "method": "CM-CPC", "column": "1"}
+    _edit(cells, row, "mean", 100.0 - verify.CELL_FLOOR)
+    assert _by_name(verify.compare_dirs(SMOKE, rerun))["tables/supplement_table1_cells.csv"].ok
+    _edit(cells, row, "mean", 100.0 - verify.CELL_FLOOR - 0.5)
+    assert not _by_name(verify.compare_dirs(SMOKE, rerun))["tables/supplement_table1_cells.csv"].ok
+    assert _by_name(verify.compare_dirs(SMOKE, rerun, floor=6.0))["tables/supplement_table1_cells.csv"].ok
+
+
+def test_seed_counts_empty_cells_and_missing_rows(rerun: Path) -> None:
+    cells = rerun / "tables" / "pose_mean_cells.csv"
+    _edit(cells, {"method": "CM-CPC", "column": "1"}, "n_seeds", 3)
+    _edit(cells, {"method": "CM-CPC", "column": "2"}, "mean", 50.0)     # n/a in the reference
+    r = _by_name(verify.compare_dirs(SMOKE, rerun))["tables/pose_mean_cells.csv"]
+    assert len(r.mismatches) == 2
+    assert any("2 seeds → 3 seeds" in m for m in r.mismatches)
+    assert any("column 2: empty → 50" in m for m in r.mismatches)
+    (rerun / "tables" / "supplement_table3_cells.csv").unlink()
+    r = _by_name(verify.compare_dirs(SMOKE, rerun))["tables/supplement_table3_cells.csv"]
+    assert r.mismatches == ["in the reference, missing from the rerun"]
+
+
+def test_a_flipped_verdict_is_a_mismatch(rerun: Path, capsys) -> None:
+    findings = rerun / "tables" / "findings.csv"
+    old = _edit(findings, {"claim": "C1"}, "verdict", "refuted")
+    assert old["verdict"] == "confirmed"
+    r = _by_name(verify.compare_dirs(SMOKE, rerun))["tables/findings.csv"]
+    assert r.mismatches == ["C1: confirmed → refuted"] and r.matched == 6
+    assert verify.main(["--preset", "smoke", "--compare-only", str(rerun), "--reference-artifacts", str(rerun)]) == 1
+    assert "C1: confirmed → refuted" in capsys.readouterr().out
+
+
+def test_contact_stats_tolerances(rerun: Path) -> None:
+    stats = rerun / "collect_contact_stats_props.csv"
+    _edit(stats, {"policy": "scripted"}, "frac_ge1", 0.58 + verify.CONTACT_ABS_TOL * 0.9)
+    _edit(stats, {"policy": "scripted"}, "mean_fingertips", 1.58 + verify.FINGERTIPS_ABS_TOL * 0.9)
+    assert _by_name(verify.compare_dirs(SMOKE, rerun))["collect_contact_stats_props.csv"].ok
+    _edit(stats, {"policy": "mpo"}, "coverage", 0.02875 + 0.06)
+    _edit(stats, {"policy": "random"}, "episodes", 3)
+    r = _by_name(verify.compare_dirs(SMOKE, rerun))["collect_contact_stats_props.csv"]
+    assert sorted(m.split(":")[0] for m in r.mismatches) == ["mpo.coverage", "random.episodes"]
+
+
+def _informativeness(path: Path, rows: list[tuple[int, int, float]], n_test: int = 8) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(["shots", "seed", "accuracy", "n_train", "n_test", "n_classes", "chance", "classifier"])
+        for shots, seed, acc in rows:
+            w.writerow([shots, seed, acc, 8 * shots, n_test, 8, 0.125, "encoder"])
+
+
+def test_informativeness_within_seed_spread_or_binomial(tmp_path: Path) -> None:
+    ref, new = tmp_path / "ref.csv", tmp_path / "new.csv"
+    # Three seeds: se = std/√3; 0.80, 0.85, 0.90 → se 0.029; two such runs: tolerance 2·√2·0.029 = 0.082.
+    _informativeness(ref, [(5, s, a) for s, a in enumerate((0.80, 0.85, 0.90))])
+    _informativeness(new, [(5, s, a + 0.07) for s, a in enumerate((0.80, 0.85, 0.90))])
+    assert verify.compare_informativeness(ref, new).ok
+    _informativeness(new, [(5, s, a + 0.10) for s, a in enumerate((0.80, 0.85, 0.90))])
+    assert not verify.compare_informativeness(ref, new).ok
+    # One seed: the binomial se of 1 000 test episodes at p = 0.9 is 0.0095 → tolerance max(0.027, floor 0.05).
+    _informativeness(ref, [(1, 0, 0.90)], n_test=1000)
+    _informativeness(new, [(1, 0, 0.86)], n_test=1000)
+    assert verify.compare_informativeness(ref, new).ok
+    _informativeness(new, [(1, 0, 0.84)], n_test=1000)
+    r = verify.compare_informativeness(ref, new)
+    assert not r.ok and "1 shots" in r.mismatches[0]
+    _informativeness(new, [(1, 0, 0.90)], n_test=999)
+    assert "split sizes" in verify.compare_informativeness(ref, new).mismatches[0]
+
+
+def test_informativeness_found_in_artifacts(tmp_path: Path, rerun: Path) -> None:
+    ref_art, new_art = tmp_path / "ref_art", tmp_path / "new_art"
+    _informativeness(ref_art / "data" / "props" / "informativeness.csv", [(1, 0, 0.625), (2, 0, 0.625)])
+    _informativeness(new_art / "data" / "props" / "informativeness.csv", [(1, 0, 0.625), (2, 0, 0.625)])
+    results = _by_name(verify.compare_dirs(SMOKE, rerun, ref_art, new_art))
+    assert results["informativeness (props)"].ok and results["informativeness (props)"].matched == 2
+    assert results["informativeness (ycb)"].skipped  # Not in the reference: reported, not failed.
+    (new_art / "data" / "props" / "informativeness.csv").unlink()
+    assert not _by_name(verify.compare_dirs(SMOKE, rerun, ref_art, new_art))["informativeness (props)"].ok
+    text = verify.format_report(verify.compare_dirs(SMOKE, rerun, ref_art, new_art))
+    assert "NOT COMPARED  informativeness (ycb)" in text and "MISMATCH      informativeness (props)" in text
+
+
+def test_usage_errors(tmp_path: Path) -> None:
+    assert verify.main(["--preset", "smoke", "--compare-only", str(tmp_path / "nope")]) == 2
+    assert verify.main(["--preset", "smoke", "--reference", str(tmp_path / "nope"), "--compare-only", str(tmp_path)]) == 2
