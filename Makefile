@@ -17,7 +17,7 @@ export MUJOCO_GL ?= egl
 export CMTOUCH_CACHE ?= $(CURDIR)/.cache
 $(shell mkdir -p .jupyter/data .jupyter/runtime .jupyter/config .jupyter/ipython .jupyter/mpl)
 
-.PHONY: install test test-fast reproduce lab lab-check record lock bench policy clean
+.PHONY: install lint test test-fast reproduce lab lab-check record lock bench policy clean
 
 install: $(STAMP)
 
@@ -29,16 +29,28 @@ $(STAMP): pyproject.toml requirements.lock
 	$(PY) -m ipykernel install --sys-prefix --name cmtouch --display-name "Python (cmtouch)"
 	@touch $(STAMP)
 
-# Unit tests, the full object/pose sweep, the notebook checks.
-test: install
+# ruff (lint + import order; config in pyproject.toml) on the code and tests, mypy on the package.
+lint: install
+	$(VENV)/bin/ruff check cmtouch tests benchmarks
+	$(VENV)/bin/mypy
+
+# Lint, then the unit tests, the full object/pose sweep, the notebook checks.
+test: lint
 	$(PY) -m pytest
 
+# Under a minute: everything but the tests marked slow (the sweeps, the pipeline, the notebooks, the browser).
 test-fast: install
 	$(PY) -m pytest -m "not slow"
 
 # DRY_RUN=1: list each stage as cached or 'would run: <why>' without starting a kernel.
 reproduce: install
 	$(PY) -m cmtouch.pipeline --preset '$(PRESET)'$(if $(filter 1 yes true,$(DRY_RUN)), --dry-run)
+
+# Rerun PRESET into a temporary directory and compare its tables with the committed figures/$(PRESET)/
+# (tolerances: cmtouch/report/verify.py); exit 1 on a mismatch. COMPARE_ONLY=DIR compares an existing rerun.
+.PHONY: verify
+verify: install
+	$(PY) -m cmtouch.report.verify --preset '$(PRESET)'$(if $(COMPARE_ONLY), --compare-only '$(COMPARE_ONLY)')
 
 # JupyterLab on notebooks/ (the kernel runs there; the notebooks resolve every path against the repo root).
 lab: install
@@ -62,11 +74,11 @@ bench: install
 policy: install
 	$(PY) -m cmtouch.collect.train_policy --steps 50000 --seed 0 --out policies --run-dir runs/mpo
 
-# Re-pin requirements.lock from a fresh resolve of pyproject.toml.
+# Re-pin requirements.lock from a fresh resolve of pyproject.toml (the runtime and the dev extra).
 lock:
 	rm -rf /tmp/cmtouch-lock && $(PYTHON) -m venv /tmp/cmtouch-lock
-	/tmp/cmtouch-lock/bin/pip install --quiet torch==2.13.0 -e .
+	/tmp/cmtouch-lock/bin/pip install --quiet torch==2.13.0 -e '.[dev]'
 	/tmp/cmtouch-lock/bin/pip freeze --exclude-editable | grep -v '^cmtouch' > requirements.lock
 
 clean:
-	rm -rf $(VENV) .jupyter .pytest_cache
+	rm -rf $(VENV) .jupyter .pytest_cache .mypy_cache .ruff_cache

@@ -33,7 +33,7 @@ import contextlib
 import io
 import os
 import sys
-from typing import Iterator
+from collections.abc import Iterator
 
 _SHOW_OVERRIDE: list[bool] = []  # stack of figure_display() states
 _SETUP_DONE = False

@@ -19,8 +19,9 @@ import os
 import re
 import secrets
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, BinaryIO, Iterator
+from typing import Any, BinaryIO
 
 
 def temp_name(path: str | os.PathLike[str]) -> Path:
@@ -151,7 +152,7 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def atomic_write_npz(path: str | os.PathLike[str], arrays: "dict[str, Any]") -> Path:
+def atomic_write_npz(path: str | os.PathLike[str], arrays: dict[str, Any]) -> Path:
     """Writes ``np.savez(**arrays)`` atomically; returns the path."""
     import numpy as np
 

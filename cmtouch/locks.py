@@ -42,7 +42,7 @@ class DirectoryLock:
         self.what = what
         self._fd: int | None = None
 
-    def acquire(self) -> "DirectoryLock":
+    def acquire(self) -> DirectoryLock:
         """Takes the lock.
 
         Raises:
@@ -83,7 +83,7 @@ class DirectoryLock:
     def held(self) -> bool:
         return self._fd is not None
 
-    def __enter__(self) -> "DirectoryLock":
+    def __enter__(self) -> DirectoryLock:
         return self.acquire()
 
     def __exit__(self, *exc: object) -> None:

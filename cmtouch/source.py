@@ -57,7 +57,7 @@ def library_files(root: str | os.PathLike[str] | None = None,
         for path in candidates:
             h = hashlib.sha256()
             with open(path, "rb") as f:
-                for chunk in iter(lambda: f.read(1 << 20), b""):
+                for chunk in iter(lambda: f.read(1 << 20), b""):  # noqa: B023 (called within this iteration)
                     h.update(chunk)
             out[path.relative_to(root).as_posix()] = h.hexdigest()
     return dict(sorted(out.items()))

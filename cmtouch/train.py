@@ -33,7 +33,6 @@ import argparse
 import contextlib
 import csv
 import dataclasses
-import glob
 import io
 import os
 import queue
@@ -161,7 +160,7 @@ class PretrainConfig:
         return out
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "PretrainConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> PretrainConfig:
         """Inverse of ``to_dict``; unknown keys are an error."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
@@ -238,7 +237,7 @@ def load_train_episodes(
 TRAINING_CODE = ("cmtouch/models", "cmtouch/objectives", "cmtouch/train.py")
 
 
-def run_identity(config: "PretrainConfig") -> dict[str, Any]:
+def run_identity(config: PretrainConfig, verify: bool = True) -> dict[str, Any]:
     """What a run's checkpoints are bound to besides their config: the data and the training code.
 
     ``data``: the dataset's digest and held-out rule (``DatasetFiles.identity``;
@@ -252,7 +251,7 @@ def run_identity(config: "PretrainConfig") -> dict[str, Any]:
     if config.data_dir is not None:
         from cmtouch.data.dataset import resolve_dataset
 
-        ident = resolve_dataset(config.data_dir).identity()
+        ident = resolve_dataset(config.data_dir, verify=verify).identity()
         data = {k: ident[k] for k in ("digest", "dataset", "test_per_class", "held_out_rule")}
     return {"data": data, "code": library_digest(library_files(parts=TRAINING_CODE))}
 
@@ -689,6 +688,7 @@ def pretrain(
     progress: bool = True,
     distributed: bool | None = None,
     on_config_change: str = "error",
+    verify: bool = True,
 ) -> Path:
     """Runs (or resumes) pretraining and returns the final checkpoint.
 
@@ -707,11 +707,13 @@ def pretrain(
         the old directory aside to ``<out_dir>.replaced-<n>`` (nothing is
         deleted) and trains afresh — what the pipeline does when a preset's
         parameters change.
+      verify: check the dataset's shards against their manifest sha256s
+        (False: trust them, for huge data already verified; the run's
+        identity still comes from the manifest's digests).
 
     Returns:
       Path of the checkpoint at ``config.steps``.
     """
-    from tqdm.auto import tqdm
 
     from cmtouch.files import remove_stale_temps
     from cmtouch.locks import DirectoryLock
@@ -723,7 +725,7 @@ def pretrain(
     # Inputs first: nothing in out_dir is touched before the data resolves and out_dir is writable.
     if episodes is None and config.data_dir is None:
         raise ValueError("pretrain: pass episodes or set config.data_dir")
-    identity = run_identity(config)
+    identity = run_identity(config, verify)
     _check_writable(out)
     lock = DirectoryLock(out, name=".pretrain.lock", what="pretraining run") if main_rank else None
     if lock is not None:
@@ -740,7 +742,7 @@ def pretrain(
                 lock.release()  # type: ignore[union-attr]
                 _check_writable(out)
                 lock = DirectoryLock(out, name=".pretrain.lock", what="pretraining run").acquire()
-        return _pretrain_locked(config, episodes, out, identity, resume=resume, progress=progress,
+        return _pretrain_locked(config, episodes, out, identity, resume=resume, progress=progress, verify=verify,
                                 distributed=distributed)
     finally:
         if lock is not None:
@@ -748,7 +750,8 @@ def pretrain(
 
 
 def _pretrain_locked(config: PretrainConfig, episodes: Sequence[Mapping[str, Any]] | None, out: Path,
-                     identity: Mapping[str, Any], *, resume: bool, progress: bool, distributed: bool | None) -> Path:
+                     identity: Mapping[str, Any], *, resume: bool, progress: bool, distributed: bool | None,
+                     verify: bool = True) -> Path:
     """The run itself, with ``out`` locked and validated (see ``pretrain``)."""
     from tqdm.auto import tqdm
 
@@ -767,7 +770,8 @@ def _pretrain_locked(config: PretrainConfig, episodes: Sequence[Mapping[str, Any
     try:
         if episodes is None:
             assert config.data_dir is not None
-            episodes = load_train_episodes(config.data_dir, config.classes, config.test_per_class, config.split_seed)
+            episodes = load_train_episodes(config.data_dir, config.classes, config.test_per_class, config.split_seed,
+                                           verify=verify)
         elif config.classes is not None:
             wanted = set(config.classes)
             episodes = [ep for ep in episodes if int(ep["object_id"]) in wanted]
@@ -923,10 +927,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr", type=float, default=None, help=helps["lr"])
     p.add_argument("--precision", default="fp32", choices=("fp32", "bf16"), help=helps["precision"])
     p.add_argument("--threads", type=int, default=0, help=helps["num_threads"])
-    p.add_argument("--no-resume", action="store_true", help="start over even if out has checkpoints")
+    p.add_argument("--no-resume", action="store_true", help="start over (the old checkpoints are moved aside, not deleted)")
+    p.add_argument("--no-verify", action="store_true", help="trust the shards' manifest sha256s without re-hashing them (huge data)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     args = p.parse_args(argv)
     from cmtouch.locks import LockedError
+
+    if "TORCHELASTIC_RUN_ID" in os.environ and sys.platform.startswith("linux"):
+        # A torchrun rank. torchrun starts each rank in a session of its own, so a signal to the
+        # launcher's process group never reaches the ranks: torchrun forwards SIGTERM / SIGINT itself,
+        # but a launcher killed otherwise (SIGKILL, OOM) would leave them training. Have the kernel
+        # kill this rank when its launcher dies, however it dies. Checkpoints are written atomically
+        # and the directory lock is an flock, so a killed rank leaves nothing to clean: rerun to resume.
+        import ctypes
+        import signal
+
+        launcher = os.getppid()
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)  # torchrun's SIGTERM ends a rank at once, even mid-collective.
+        if launcher == 1 or os.getppid() != launcher:  # It died before the request took effect.
+            return 1
 
     try:
         config = PretrainConfig(
@@ -941,7 +961,8 @@ def main(argv: list[str] | None = None) -> int:
             from cmtouch.data.synthetic import synthetic_paired_episodes
 
             episodes = synthetic_paired_episodes(args.synthetic, args.seq_len, args.seed)
-        path = pretrain(config, episodes, resume=not args.no_resume, progress=not args.no_progress)
+        path = pretrain(config, episodes, resume=not args.no_resume, progress=not args.no_progress,
+                        verify=not args.no_verify)
     except (ValueError, FileNotFoundError, argparse.ArgumentTypeError, LockedError) as e:
         print(f"cmtouch pretrain: error: {e}", file=sys.stderr, flush=True)
         return 2

@@ -14,10 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from cmtouch.collect.config import parse_shard_name
-
 from cmtouch.collect import cli
-from cmtouch.collect.config import CollectConfig
+from cmtouch.collect.config import CollectConfig, parse_shard_name
 from cmtouch.collect.runner import collect
 from cmtouch.data.tfrecord import iter_records
 
@@ -85,6 +83,7 @@ def test_collect_rerun_and_refusal(tmp_path, capsys):
     assert _shas(out) == before
 
 
+@pytest.mark.slow  # a collection subprocess, killed and resumed (~14 s)
 def test_resume_after_sigkill(tmp_path):
     """Kills a two-worker collector mid-run; the rerun completes it exactly."""
     out = tmp_path / "killed"

@@ -160,6 +160,7 @@ def test_informativeness_curve_on_separable_data():
         inf.informativeness_curve(data, classifier="svm")
 
 
+@pytest.mark.slow  # collects and trains the informativeness probes (~7 s)
 def test_informativeness_cli_writes_curve_csv_and_plot(tmp_path, capsys):
     args = ["--classes", "0,1", "--per-class", "3", "--test", "1", "--shots", "1,2", "--classifier", "raw",
             "--policy", "scripted", "--episode-steps", "6", "--out", str(tmp_path)]

@@ -127,6 +127,7 @@ def test_shard_layout_and_seeds():
 # -- collection ------------------------------------------------------------------
 
 
+@pytest.mark.slow  # a two-worker collection (~7 s)
 def test_same_shards_for_one_and_two_workers(reference, tmp_path):
     collect(CollectConfig(**TINY, workers=2), tmp_path, progress=False)
     ref = _shas(reference)
@@ -338,6 +339,7 @@ def test_worker_episode_is_independent_of_history():
 # -- Ray (only where it is installed) -----------------------------------------------
 
 
+@pytest.mark.slow  # starts a local Ray cluster when ray is installed (~11 s)
 def test_ray_executor_matches_local(reference, tmp_path):
     pytest.importorskip("ray")
     collect(CollectConfig(**TINY, workers=2, executor="ray"), tmp_path, progress=False)

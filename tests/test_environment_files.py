@@ -21,8 +21,8 @@ def _lock() -> dict[str, str]:
 
 
 def test_every_dependency_is_pinned_in_the_lock_and_satisfies_its_range():
-    from packaging.specifiers import SpecifierSet
     from packaging.requirements import Requirement
+    from packaging.specifiers import SpecifierSet
     from packaging.version import Version
 
     deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
@@ -33,6 +33,24 @@ def test_every_dependency_is_pinned_in_the_lock_and_satisfies_its_range():
         assert name in pins, f"{req.name} (pyproject.toml) is missing from requirements.lock"
         version = Version(pins[name].split("+")[0])
         assert version in SpecifierSet(str(req.specifier)), f"lock pins {name}=={pins[name]}, pyproject asks {req.specifier}"
+
+
+def test_the_dev_extra_is_pinned_in_the_lock_and_runtime_needs_no_test_tools():
+    """`make install` installs the lock only: it must hold the test, lint and lab tools of the dev extra."""
+    from packaging.requirements import Requirement
+    from packaging.specifiers import SpecifierSet
+    from packaging.version import Version
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    pins = _lock()
+    dev = [Requirement(d) for d in project["optional-dependencies"]["dev"]]
+    for req in dev:
+        name = re.sub(r"[-_.]+", "-", req.name).lower()
+        assert name in pins, f"{req.name} (dev extra) is missing from requirements.lock"
+        assert Version(pins[name]) in SpecifierSet(str(req.specifier)), f"lock pins {name}=={pins[name]}, dev asks {req.specifier}"
+    assert {"pytest", "jupyterlab", "ruff", "mypy"} <= {r.name for r in dev}
+    runtime = {Requirement(d).name for d in project["dependencies"]}
+    assert not runtime & {"pytest", "jupyterlab", "ruff", "mypy", "pre-commit", "nbstripout"}
 
 
 def test_torch_is_pinned_to_the_cpu_build_everywhere():

@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from test_report import make_results
 
 from cmtouch.data.synthetic import synthetic_paired_episodes
 from cmtouch.evaluate import experiments as ex
@@ -20,8 +21,6 @@ from cmtouch.evaluate.features import pool, raw_features
 from cmtouch.evaluate.stats import paired_bootstrap, with_run_ids
 from cmtouch.report import tables
 from cmtouch.train import PretrainConfig, list_checkpoints, pretrain
-
-from test_report import make_results
 
 
 def test_episode_features_last_mean_and_both() -> None:

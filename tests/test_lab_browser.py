@@ -7,15 +7,17 @@ installs it), unless ``CMTOUCH_REQUIRE_CHROMIUM=1`` (``make lab-check``).
 import os
 import shutil
 
+import lab_check
 import pytest
 
 from cmtouch import paths
 
-import lab_check
-
 NEEDED = os.environ.get("CMTOUCH_REQUIRE_CHROMIUM") == "1"
-pytestmark = pytest.mark.skipif(lab_check.chromium() is None and not NEEDED,
-                                reason="chromium not installed (apt-get install -y chromium)")
+pytestmark = [
+    pytest.mark.slow,  # papermill, a JupyterLab server and headless Chromium
+    pytest.mark.skipif(lab_check.chromium() is None and not NEEDED,
+                       reason="chromium not installed (apt-get install -y chromium)"),
+]
 
 
 def test_jupyterlab_renders_every_image_of_an_executed_notebook(tmp_path):

@@ -7,8 +7,8 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from cmtouch.models.decoder import Decoder
 from cmtouch.data.synthetic import synthetic_paired_episodes
+from cmtouch.models.decoder import Decoder
 from cmtouch.models.touch import TOUCH_KEYS, Normalizer, TouchEncoder, touch_input
 from cmtouch.models.vision import ResidualBlock, VisionEncoder
 

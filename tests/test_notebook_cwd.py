@@ -40,6 +40,7 @@ def _stray_files():
                   and not (p.parent == NOTEBOOKS and (p.suffix == ".ipynb" or p.name == "README.md")))
 
 
+@pytest.mark.slow  # runs notebooks 00 and 01 (simulation, collection) twice with papermill
 @pytest.mark.parametrize("where", ["notebooks", "elsewhere"])
 def test_00_and_01_run_from_any_working_directory(where, tmp_path):
     import papermill as pm

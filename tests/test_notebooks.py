@@ -68,6 +68,7 @@ EXPECTED_TABLES = ["fewshot_main", "supplement_table1", "supplement_table2", "su
 METHODS = ["L3", "CMDC", "TCN", "CMC", "CM-CPC", "CM-CPC-H", "CM-GEN", "scratch", "raw", "random"]
 
 
+@pytest.mark.slow  # the whole smoke pipeline, twice and a partial rerun: minutes
 def test_smoke_pipeline_end_to_end_cache_and_partial_rerun(tmp_path, monkeypatch):
     runs, figures, artifacts = tmp_path / "runs", tmp_path / "figures", tmp_path / "artifacts"
     executed = pipeline.run("smoke", runs, figures, artifacts_dir=artifacts)
@@ -116,6 +117,7 @@ def test_smoke_pipeline_end_to_end_cache_and_partial_rerun(tmp_path, monkeypatch
                                     "03_few_shot-cross", "03_few_shot-pose", "04_tables", "05_radar_plots"])
 
 
+@pytest.mark.slow  # starts a papermill kernel
 def test_a_failing_cell_stops_the_pipeline_naming_the_executed_notebook(tmp_path, monkeypatch):
     presets = tmp_path / "presets"
     presets.mkdir()

@@ -11,7 +11,14 @@ import torch
 from cmtouch.data.synthetic import synthetic_paired_episodes
 from cmtouch.models.touch import Normalizer, TouchEncoder, touch_input
 from cmtouch.models.vision import VisionEncoder
-from cmtouch.objectives import LEARNING_RATES, LatentBatch, UnknownObjectiveError, canonical_name, get_objective, learning_rate
+from cmtouch.objectives import (
+    LEARNING_RATES,
+    LatentBatch,
+    UnknownObjectiveError,
+    canonical_name,
+    get_objective,
+    learning_rate,
+)
 from cmtouch.objectives.cmc import cmc_loss
 from cmtouch.objectives.cmdc import INTERVALS, cmdc_loss, distance_class, sample_cmdc_pairs
 from cmtouch.objectives.gen import gen_loss

@@ -11,7 +11,7 @@ import pytest
 import torch
 from torch import nn
 
-from cmtouch.models.init import FORGET_GATE_BIAS, paper_init_
+from cmtouch.models.init import FORGET_GATE_BIAS
 from cmtouch.models.touch import TouchEncoder
 from cmtouch.models.vision import VisionEncoder
 from cmtouch.objectives.registry import OBJECTIVES
@@ -59,6 +59,7 @@ def _latent_spread(frames: torch.Tensor, init: bool) -> float:
     return float(z.std(0).mean() / z.norm(dim=1).mean())
 
 
+@pytest.mark.slow  # its fixture collects 16 real episodes with frames (~11 s)
 def test_vision_latents_of_distinct_frames_differ_at_init(tiny_props: list[dict]) -> None:
     # 10 real frames of one episode, 5 steps apart: the hand moves over the prop.
     frames = torch.from_numpy(np.asarray(tiny_props[0]["camera"])[::5][:10].copy())
@@ -70,13 +71,24 @@ def test_vision_latents_of_distinct_frames_differ_at_init(tiny_props: list[dict]
 
 
 def test_last_step_remembers_more_than_the_last_few_inputs() -> None:
-    # Forget bias 1: the gradient of out[199] w.r.t. the input 10 steps back is not negligible.
-    torch.manual_seed(0)
-    enc = TouchEncoder()
-    x = torch.randn(1, 200, 63, requires_grad=True)
-    enc(x)[0, -1].sum().backward()
-    g = x.grad[0].norm(dim=1)
-    assert float(g[189] / g[199]) > 0.05
+    # Forget bias 1: the gradient of out[199] w.r.t. the input 10 steps back, relative to the last
+    # input's, measured 0.021 with the paper init and 0.0012 with PyTorch's defaults (20 steps back:
+    # 0.0034 vs 1.6e-5).
+    def ratio(paper_init: bool) -> float:
+        torch.manual_seed(0)
+        enc = TouchEncoder()
+        if not paper_init:
+            for m in enc.modules():
+                if isinstance(m, (nn.Linear, nn.LSTM)):
+                    m.reset_parameters()
+        x = torch.randn(1, 200, 63, requires_grad=True)
+        enc(x)[0, -1].sum().backward()
+        assert x.grad is not None
+        g = x.grad[0].norm(dim=1)
+        return float(g[189] / g[199])
+
+    paper, default = ratio(True), ratio(False)
+    assert paper > 0.01 and paper > 10 * default, (paper, default)
 
 
 @pytest.mark.slow

@@ -166,6 +166,7 @@ def _nonempty(paths):
         assert data.startswith(b"\x89PNG") if p.suffix == ".png" else data.startswith(b"%PDF")
 
 
+@pytest.mark.slow  # renders every radar, curve and confusion figure as PNG and PDF (~4 s)
 def test_radar_curves_and_confusions_write_png_and_pdf(tmp_path):
     df = make_results()
     df = df[df.experiment.isin(["within", "pose"])]

@@ -121,6 +121,7 @@ def _pixel(physics, point):
     return 32 + f * rel[0] / -rel[2], 32 - f * rel[1] / -rel[2]
 
 
+@pytest.mark.slow  # a sweep: every YCB object at four poses (~1.5 s each)
 @pytest.mark.parametrize("object_id", range(10))
 def test_camera_sees_the_fingertips_and_the_touched_top_of_every_ycb_object(object_id):
     """The touched region — every fingertip and the object's top — is inside the image.

@@ -29,8 +29,8 @@ import dataclasses
 import hashlib
 import json
 import multiprocessing as mp
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd

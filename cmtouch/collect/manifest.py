@@ -129,7 +129,7 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
     return h.hexdigest()
 
 
-def check_shard(path: str | os.PathLike[str], record: "ShardRecord", verify: bool = True) -> None:
+def check_shard(path: str | os.PathLike[str], record: ShardRecord, verify: bool = True) -> None:
     """Checks one listed shard against its manifest entry.
 
     Args:

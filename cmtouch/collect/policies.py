@@ -10,7 +10,7 @@ index.
 from __future__ import annotations
 
 import abc
-from typing import Callable
+from collections.abc import Callable
 
 import dm_env
 import numpy as np

@@ -30,7 +30,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cmtouch.collect.mpo import OBS_DIM, MPOConfig, MPOLearner, NStepAccumulator, ReplayBuffer, encode_observation, save_actor
+from cmtouch.collect.mpo import (
+    OBS_DIM,
+    MPOConfig,
+    MPOLearner,
+    NStepAccumulator,
+    ReplayBuffer,
+    encode_observation,
+    save_actor,
+)
 from cmtouch.collect.policies import blind_observation
 from cmtouch.files import atomic_write_bytes
 from cmtouch.sim.env import EnvConfig, TouchEnv

@@ -61,7 +61,7 @@ class CorruptRecordError(ValueError):
             where.append(f"record {self.index}")
         return ": ".join(where + [self.reason])
 
-    def located(self, path: str | None, index: int | None) -> "CorruptRecordError":
+    def located(self, path: str | None, index: int | None) -> CorruptRecordError:
         """Returns a copy of this error (same class) that names file and record.
 
         Args:

@@ -240,7 +240,7 @@ class RecordWriter:
             except FileNotFoundError:
                 pass
 
-    def __enter__(self) -> "RecordWriter":
+    def __enter__(self) -> RecordWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

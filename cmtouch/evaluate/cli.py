@@ -32,14 +32,14 @@ import argparse
 import copy
 import sys
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+import torch
 from torch import nn
 
 from cmtouch.evaluate import experiments as ex
-import torch
 
 if TYPE_CHECKING:
     from cmtouch.models.touch import Normalizer
@@ -121,7 +121,7 @@ def load_frozen_encoder(ckpt: Path) -> nn.Module:
     return nn.Sequential(normalizer, encoder).eval()
 
 
-def scratch_factory(norm: "Normalizer") -> Callable[[], nn.Module]:
+def scratch_factory(norm: Normalizer) -> Callable[[], nn.Module]:
     """Factory of a randomly initialised (paper init) TouchEncoder behind a fixed input normaliser.
 
     Args:
@@ -139,7 +139,7 @@ def scratch_factory(norm: "Normalizer") -> Callable[[], nn.Module]:
 
 
 def source_normalizer(checkpoint: Callable[[str], Path] | None, objectives: Sequence[str],
-                      source_inputs: np.ndarray | None) -> "Normalizer":
+                      source_inputs: np.ndarray | None) -> Normalizer:
     """The input normaliser of the source set, shared by every method of an experiment.
 
     The rule (one for all methods, every experiment): touch inputs are

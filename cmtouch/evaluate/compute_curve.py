@@ -123,14 +123,19 @@ def plot(summary: pd.DataFrame, references: pd.DataFrame, stem: str | os.PathLik
                     continue
                 x = d["pretrain_step"].clip(lower=0) + 1  # log axis: step 0 is drawn at 1
                 ax.plot(x, d["mean"] * 100, "o-", ms=3, lw=1.2, color=colours(c % 10), label=display_name(m))
-                ax.fill_between(x, d["ci_low"] * 100, d["ci_high"] * 100, color=colours(c % 10), alpha=0.12, lw=0)
+                ax.fill_between(x, (d["ci_low"] * 100).clip(0, 100), (d["ci_high"] * 100).clip(0, 100),
+                                color=colours(c % 10), alpha=0.08, lw=0)
             for m, style in (("raw", "--"), ("scratch", ":")):
                 r = references[(references["target"] == tgt) & (references["shot"] == k) & (references["method"] == m)]
                 if not r.empty:
                     ax.axhline(float(r["accuracy"].iloc[0]) * 100, ls=style, c="k", lw=1, label=m)
             ax.set_xscale("log")
+            steps = sorted(summary["pretrain_step"].unique())
+            ax.set_xticks([s + 1 for s in steps], [str(s) for s in steps])
+            ax.minorticks_off()
+            ax.set_ylim(0, 100)
             ax.set_title(f"{tgt} · {k}-shot", fontsize=9)
-            ax.set_xlabel("pretraining steps + 1", fontsize=8)
+            ax.set_xlabel("pretraining steps (log scale; 0 = untrained)", fontsize=8)
             ax.set_ylabel("accuracy %", fontsize=8)
             ax.tick_params(labelsize=7)
     handles, labels = axes[0][0].get_legend_handles_labels()

@@ -135,7 +135,7 @@ def verdict(ci_low: float, ci_high: float) -> str:
 RUN_STRIDE = 1000  # run id = pretrain_seed × RUN_STRIDE + few-shot seed
 
 
-def with_run_ids(results: "pd.DataFrame") -> "pd.DataFrame":
+def with_run_ids(results: pd.DataFrame) -> pd.DataFrame:
     """Results whose ``seed`` names the whole run: (pretraining seed, few-shot seed) → one id.
 
     A run is the unit of replication: a pretrained checkpoint and one few-shot

@@ -89,12 +89,12 @@ class Normalizer(nn.Module):
         return int(self.mean.shape[0])
 
     @classmethod
-    def identity(cls, dim: int) -> "Normalizer":
+    def identity(cls, dim: int) -> Normalizer:
         """A normaliser that changes nothing (mean 0, std 1)."""
         return cls(np.zeros(dim, np.float32), np.ones(dim, np.float32))
 
     @classmethod
-    def from_arrays(cls, arrays: Iterable[np.ndarray]) -> "Normalizer":
+    def from_arrays(cls, arrays: Iterable[np.ndarray]) -> Normalizer:
         """Computes stats over all rows of all arrays (float64 accumulation, one pass).
 
         Args:
@@ -135,7 +135,7 @@ class Normalizer(nn.Module):
         return cls((shift + mean_d).astype(np.float32), std.astype(np.float32))
 
     @classmethod
-    def from_episodes(cls, episodes: Iterable[Mapping[str, np.ndarray]], keys: Sequence[str] = TOUCH_KEYS) -> "Normalizer":
+    def from_episodes(cls, episodes: Iterable[Mapping[str, np.ndarray]], keys: Sequence[str] = TOUCH_KEYS) -> Normalizer:
         """Stats of ``touch_input`` over episodes (pass the *training* split only)."""
         return cls.from_arrays(touch_input(ep, keys) for ep in episodes)
 

@@ -25,8 +25,8 @@ import numpy as np
 import pandas as pd
 
 from cmtouch.evaluate.stats import CELL_KEYS, best_verdict, paired_bootstrap, with_run_ids
-from cmtouch.report.paper_numbers import CROSS_MODAL_PAPER_METHODS, paper_method_name
 from cmtouch.files import atomic_write_text
+from cmtouch.report.paper_numbers import CROSS_MODAL_PAPER_METHODS, paper_method_name
 
 CROSS_MODAL = "*cross-modal*"
 NOT_TESTED = "not tested"

@@ -31,7 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cmtouch.files import atomic_write_text
-from cmtouch.paths import figures_dir, runs_dir as default_runs_dir
+from cmtouch.paths import figures_dir
+from cmtouch.paths import runs_dir as default_runs_dir
 
 WIDGET_VIEW = "application/vnd.jupyter.widget-view+json"
 WIDGET_STATE = "application/vnd.jupyter.widget-state+json"
@@ -204,7 +205,7 @@ def _fit(notebooks: dict[str, dict], budget: int) -> dict[str, str]:
         if not pngs:
             break
         excess, shrunk = total - budget, 0
-        for size, name, data in pngs:
+        for size, _name, data in pngs:
             if shrunk >= excess or size < 20_000:
                 break
             new = _downscale_png(data["image/png"], 0.7)
@@ -277,8 +278,8 @@ def export_record(preset: str, runs_dir: str | Path | None = None, dest: str | P
 
 
 def _export_html(path: Path) -> Path:
-    from nbconvert import HTMLExporter
     import nbformat
+    from nbconvert import HTMLExporter
 
     body, _ = HTMLExporter(template_name="lab").from_notebook_node(nbformat.read(str(path), as_version=4))
     return atomic_write_text(path.with_suffix(".html"), body)

@@ -27,9 +27,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from cmtouch.report.paper_numbers import YCB_OBJECT_COLUMNS  # noqa: E402
 from cmtouch.evaluate.stats import with_run_ids  # noqa: E402
 from cmtouch.files import atomic_write_text, save_figure  # noqa: E402
+from cmtouch.report.paper_numbers import YCB_OBJECT_COLUMNS  # noqa: E402
 from cmtouch.report.tables import display_name, order_methods  # noqa: E402
 
 RADAR_SHOTS: tuple[int, ...] = (1, 10, 50, 100)

@@ -102,7 +102,10 @@ class Table:
 
 
 def display_name(method: str) -> str:
-    """The paper's row name where it has one, else the method name as is."""
+    """The paper's row name where it has one, else the method name as is (``cmc@last`` → ``CMC @last``)."""
+    if "@" in method:
+        base, pooling = method.split("@", 1)
+        return f"{display_name(base)} @{pooling}"
     return paper_method_name(method) or method
 
 
@@ -210,7 +213,7 @@ def feature_variants_table(results: pd.DataFrame, shots: Sequence[int] = PAPER_S
     Rows are ``<method>`` (the headline feature) and ``<method>@<pooling>``
     (``raw@last`` = the raw last step), grouped by method.
     """
-    have = results.loc[results["experiment"] == "within", "method"].unique().tolist()
+    have = [m for m in results.loc[results["experiment"] == "within", "method"].unique().tolist() if "+" not in m]
     base = order_methods(dict.fromkeys(m.split("@", 1)[0] for m in have))
     rows = tuple(m for b in base for m in sorted((m for m in have if m.split("@", 1)[0] == b), key=lambda m: ("@" in m, m)))
     blocks = tuple(shot_block(results, title, "within", f"{ds}:all", f"{ds}:all", rows, shots)

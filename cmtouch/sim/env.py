@@ -22,8 +22,8 @@ contact with the object.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import dm_env
 import mujoco
@@ -35,12 +35,12 @@ from cmtouch.sim.hand import NUM_ACTUATORS, NUM_FINGERS, NUM_JOINTS
 from cmtouch.sim.scene import (
     CAMERA,
     IMAGE_SIZE,
-    object_top,
     OBJECT_BODY,
     SUBSTEPS,
     Scene,
     build_scene,
     object_key,
+    object_top,
 )
 from cmtouch.sim.touch import CHANNELS, GRID, TouchSensor, reduce_grid
 

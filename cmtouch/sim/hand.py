@@ -94,7 +94,7 @@ class HandMount:
     """
 
     pos: tuple[float, float, float] = (-0.38, -0.015, 0.05)
-    quat: tuple[float, float, float, float] = tuple(palm_down_quat())  # type: ignore[assignment]
+    quat: tuple[float, float, float, float] = tuple(palm_down_quat())
 
 
 def hand_spec(timestep: float, mount: HandMount = HandMount()) -> mujoco.MjSpec:

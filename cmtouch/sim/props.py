@@ -32,7 +32,7 @@ MuJoCo 4 no longer has.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import mujoco
 import numpy as np
@@ -192,7 +192,7 @@ def _flex_xml(flex_type: str, count, spacing, pins: str, pos=(0.0, 0.0, 0.0)) ->
   </flexcomp></body></worldbody></mujoco>"""
 
 
-@lru_cache(maxsize=None)
+@cache
 def _bottom_nodes(flex_type: str, count: tuple[int, int, int], spacing: tuple[float, ...]) -> tuple[int, ...]:
     """Indices of the trilinear nodes on the prop's bottom face.
 

@@ -19,7 +19,7 @@ front-left view from above was occluded by the flexing hand after ~1 s).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 
 import mujoco
 import numpy as np
@@ -169,7 +169,7 @@ def build_scene(key: str | None, mount: HandMount = HandMount()) -> Scene:
     return Scene(key or "none", dataset, class_id, model, geoms, flexes, height)
 
 
-@lru_cache(maxsize=None)
+@cache
 def object_top(dataset: str, class_id: int, pose_id: int = -1) -> float:
     """Height (m) of an object's highest point above its frame's origin.
 

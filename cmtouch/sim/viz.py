@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import matplotlib
 
@@ -13,10 +13,10 @@ if _display.kernel() is None:  # scripts and workers render off-screen; a notebo
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from cmtouch.files import save_figure  # noqa: E402,F401  (re-exported for notebooks)
 from cmtouch.sim.env import HandPhysics  # noqa: E402
 from cmtouch.sim.hand import FINGERS  # noqa: E402
 from cmtouch.sim.scene import build_scene, object_top, parse_key  # noqa: E402
-from cmtouch.files import save_figure  # noqa: E402,F401  (re-exported for notebooks)
 
 _display.setup()
 
