@@ -130,7 +130,7 @@ def plot(summary: pd.DataFrame, references: pd.DataFrame, stem: str | os.PathLik
                 if not r.empty:
                     ax.axhline(float(r["accuracy"].iloc[0]) * 100, ls=style, c="k", lw=1, label=m)
             ax.set_xscale("log")
-            steps = sorted(summary["pretrain_step"].unique())
+            steps = sorted(summary.loc[summary["target"] == tgt, "pretrain_step"].unique())
             ax.set_xticks([s + 1 for s in steps], [str(s) for s in steps])
             ax.minorticks_off()
             ax.set_ylim(0, 100)
