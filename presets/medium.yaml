@@ -1,0 +1,65 @@
+description: >
+  An overnight CPU run (not yet measured end to end): the small preset's collection, ten times its
+  pretraining (props-all 6000 steps, YCB-all 2000, Set1/Set2 1000; bf16 where native; three
+  pretraining seeds for the all-set checkpoints and six kept checkpoints for the compute curve), and
+  5 few-shot seeds. Extrapolated from the small preset's measured stage times: ~6-8 h on 2 cores.
+stages:
+  - notebook: 00_environment.ipynb
+    parameters: {render_size: 160, include_ycb: true, episode_steps: 200, film_every: 20}
+  - name: 01_collection-props
+    notebook: 01_collection.ipynb
+    parameters: {dataset: props, per_class: 30, test_per_class: 10, episode_steps: 200, workers: 2,
+                 compare_episodes: 1, informativeness_shots: "1,5,10,20", informativeness_steps: 300}
+  - name: 01_collection-ycb
+    notebook: 01_collection.ipynb
+    # 60 test episodes (one per pose) + 120 train (two per pose) per object.
+    parameters: {dataset: ycb, per_class: 180, test_per_class: 60, episode_steps: 100, workers: 2,
+                 compare_objects: "0,4,8", compare_episodes: 1, informativeness_shots: "1,5,10",
+                 informativeness_steps: 300}
+  # Pretraining (the small preset's recipe, ten times longer): the paper init, bf16 where the CPU runs it natively (AMX /
+  # AVX512-BF16; fp32 elsewhere), 8 × 50 windows with 10 vision frames. The budget goes where the
+  # claims are tested: props-all 6000 steps and YCB-all 2000, each with three pretraining seeds and six
+  # kept checkpoints for the compute curve (0 = the untrained encoder); Set1/Set2 runs 1000 steps.
+  # One torch thread: on 2 cores anything running beside two threads made them ~20x slower.
+  - notebook: 02_pretraining.ipynb
+    foreach: {objective: [l3, cmdc, tcn, cmc, cpc, cpc_h, gen]}
+    needs: ["01_collection-*"]
+    parameters: {steps: 6000, dataset_steps: {props: 6000, ycb: 2000}, set_steps: 1000, all_seeds: [0, 1, 2],
+                 curve_points: 6, batch_size: 8, seq_len: 50, vision_steps: 10, ckpt_every: 500,
+                 precision: auto, num_threads: 1}
+  # Few-shot: 300 minibatch-64 steps at lr 1e-3 stand in for the paper's 50 000 full steps at 1e-4
+  # (CPU budget; docs/deviations.md). within first: it chooses the headline episode feature on
+  # validation episodes (never test) and reports every feature variant; the others reuse the choice.
+  # Scratch early-stops on a validation part of its shots (patience 3 checks of 50 steps) under a
+  # step cap: 300 in within, 200 in unseen / cross, 100 in pose (1–2 shots per pose leave no
+  # validation part). Probes and fine-tuning are left to the paper preset.
+  - name: 03_few_shot-within
+    notebook: 03_few_shot.ipynb
+    needs: ["02_pretraining-*"]
+    parameters: &fewshot {experiment: within, shots: [1, 5, 20], seeds: 5, pretrain_seeds: [0, 1, 2], steps: 300,
+                          lr: 0.001, batch_size: 64, encoder_steps: 1000, encoder_batch_size: 16, patience: 3,
+                          probes: false, finetune: false, feature_variants: true, num_threads: 1}
+  - name: 03_few_shot-cross
+    notebook: 03_few_shot.ipynb
+    needs: ["02_pretraining-*", "03_few_shot-within"]
+    parameters: {<<: *fewshot, experiment: cross, encoder_steps: 200, feature_variants: false}
+  - name: 03_few_shot-unseen
+    notebook: 03_few_shot.ipynb
+    needs: ["02_pretraining-*", "03_few_shot-within"]
+    parameters: {<<: *fewshot, experiment: unseen, pretrain_seeds: [0], encoder_steps: 200, feature_variants: false}
+  # Pose has two train episodes per pose, so its shots stop at 2.
+  - name: 03_few_shot-pose
+    notebook: 03_few_shot.ipynb
+    needs: ["02_pretraining-*", "03_few_shot-within"]
+    parameters: {<<: *fewshot, experiment: pose, shots: [1, 2], pretrain_seeds: [0], encoder_steps: 100,
+                 feature_variants: false}
+  - notebook: 04_tables.ipynb
+    needs: ["03_few_shot-*"]
+    parameters: {shots: [1, 5, 20], pose_shots: [1, 2], pose_object_shot: 2}
+  - notebook: 05_radar_plots.ipynb
+    needs: ["03_few_shot-*"]
+    parameters: {confusion_shot: 2}
+  - notebook: 06_compute_curve.ipynb
+    needs: ["02_pretraining-*", "03_few_shot-within"]
+    parameters: {shots: [1, 5, 20], seeds: 3, pretrain_seeds: [0, 1, 2], steps: 300, lr: 0.001, batch_size: 64,
+                 patience: 3, num_threads: 1}
