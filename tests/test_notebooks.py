@@ -13,6 +13,16 @@ NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_papermill_parses_every_parameter(path, caplog):
+    # papermill's parser gives up on a line whose comment holds "=" (and then warns at run time).
+    import papermill as pm
+
+    params = pm.inspect_notebook(str(path))
+    assert set(params) == pipeline.notebook_parameters(path)
+    assert "Unable to parse" not in caplog.text
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
 def test_notebook_is_committed_without_outputs_and_has_parameters(path):
     nb = json.loads(path.read_text())
     for cell in nb["cells"]:
@@ -62,9 +72,9 @@ EXPECTED_FIGURES = [
     "figures/curves_within", "figures/curves_unseen", "figures/curves_cross", "figures/curves_pose",
     "figures/pose_radar", "figures/pose_confusion_gen_1shot",
 ]
-# Supplement Table 4 (10-shot pose accuracy per object) is pose_objects_10shot.
+# Supplement Table 4 (per-object pose accuracy) is written at the smoke preset's own pose shot, 1.
 EXPECTED_TABLES = ["fewshot_main", "supplement_table1", "supplement_table2", "supplement_table3",
-                   "pose_mean", "pose_objects_10shot"]
+                   "pose_mean", "pose_objects_1shot"]
 METHODS = ["L3", "CMDC", "TCN", "CMC", "CM-CPC", "CM-CPC-H", "CM-GEN", "scratch", "raw", "random"]
 
 
