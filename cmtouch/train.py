@@ -311,6 +311,10 @@ class EpisodeBatches:
         self.camera: list[np.ndarray] = []
         for i, ep in enumerate(episodes):
             t = touch_input(ep, touch_keys)
+            if not np.all(np.isfinite(t)):
+                where = f"episode_index {int(ep['episode_index'])}" if "episode_index" in ep else f"episode {i}"
+                raise ValueError(f"EpisodeBatches: {where} (object {int(np.asarray(ep['object_id']).ravel()[0])}) "
+                                 f"has NaN/Inf in its touch input {list(touch_keys)}")
             if CAMERA_KEY not in ep:
                 raise ValueError(f"EpisodeBatches: episode {i} has no {CAMERA_KEY!r}")
             cam = np.asarray(ep[CAMERA_KEY])

@@ -395,3 +395,18 @@ def test_pipeline_removes_stale_temporaries_of_a_killed_run(presets, tmp_path, m
     monkeypatch.setattr(pm, "execute_notebook", _fake_execute([]))
     pipeline.run("p", runs, tmp_path / "f", artifacts_dir=tmp_path / "a")
     assert not stale.exists()
+
+
+def test_nan_in_a_training_episode_is_named(tmp_path):
+    import numpy as np
+    import pytest
+
+    from cmtouch.data.synthetic import synthetic_paired_episodes
+    from cmtouch.train import EpisodeBatches
+
+    eps = synthetic_paired_episodes(3, 12, seed=0, image_size=16)
+    eps[1]["shadowhand_motor/joints_vel"] = np.array(eps[1]["shadowhand_motor/joints_vel"], dtype=np.float32)
+    eps[1]["shadowhand_motor/joints_vel"][4, 2] = np.nan
+    eps[1]["episode_index"] = 17
+    with pytest.raises(ValueError, match=r"episode_index 17 .*NaN/Inf"):
+        EpisodeBatches(eps, 2, 8, 4)
