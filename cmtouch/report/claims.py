@@ -269,6 +269,19 @@ def findings(
     return pd.DataFrame(summary_rows), details
 
 
+def _comparison_lines(rows: pd.DataFrame, key: str) -> list[str]:
+    """One Markdown table row per paired comparison (A, B, cells, means, A − B [CI], verdict), led by ``key``."""
+    lines = []
+    for r in rows.itertuples():
+        lead = f"| {getattr(r, key)} | {r.label} |" if key == "claim" else f"| {getattr(r, key)} |"
+        if r.verdict == NOT_TESTED:
+            lines.append(f"{lead} {r.a} | {r.b} | 0 | | | {r.note} | {r.verdict} |")
+            continue
+        lines.append(f"{lead} {r.a} | {r.b} | {r.n_cells} | {r.mean_a * 100:.1f} | {r.mean_b * 100:.1f} | "
+                     f"{r.diff * 100:+.1f} [{r.ci_low * 100:+.1f}, {r.ci_high * 100:+.1f}] | {r.verdict} |")
+    return lines
+
+
 def findings_markdown(summary: pd.DataFrame, details: pd.DataFrame) -> str:
     """Markdown: the claims with verdicts, then every comparison with its CI (accuracy in points)."""
     lines = ["## Findings", "", "| claim | paper's words | verdict | confirmed / refuted / inconclusive / not tested |",
@@ -277,12 +290,7 @@ def findings_markdown(summary: pd.DataFrame, details: pd.DataFrame) -> str:
         lines.append(f"| {r.claim} | “{r.words}” ({r.where}) | **{r.verdict}** | "
                      f"{r.n_confirmed} / {r.n_refuted} / {r.n_inconclusive} / {r.n_not_tested} |")
     lines += ["", "| claim | comparison | A | B | cells | A | B | A − B [95% CI] | verdict |", "|---|---|---|---|---|---|---|---|---|"]
-    for r in details.itertuples():
-        if r.verdict == NOT_TESTED:
-            lines.append(f"| {r.claim} | {r.label} | {r.a} | {r.b} | 0 | | | {r.note} | {r.verdict} |")
-            continue
-        lines.append(f"| {r.claim} | {r.label} | {r.a} | {r.b} | {r.n_cells} | {r.mean_a * 100:.1f} | {r.mean_b * 100:.1f} | "
-                     f"{r.diff * 100:+.1f} [{r.ci_low * 100:+.1f}, {r.ci_high * 100:+.1f}] | {r.verdict} |")
+    lines += _comparison_lines(details, "claim")
     return "\n".join(lines) + "\n"
 
 
@@ -345,12 +353,7 @@ def learning_checks_markdown(checks: pd.DataFrame, best: str | None) -> str:
         lines.append(f"- the best objective on validation, **{best}**, above raw and the random encoder at 1 and 5 shots: "
                      f"**{'yes' if ok else 'no'}** ({', '.join(f'{r.check}: {r.verdict}' for r in top.itertuples())})")
     lines += ["", "| check | A | B | cells | A % | B % | A − B [95% CI] | verdict |", "|---|---|---|---|---|---|---|---|"]
-    for r in checks.itertuples():
-        if r.verdict == NOT_TESTED:
-            lines.append(f"| {r.check} | {r.a} | {r.b} | 0 | | | {r.note} | {r.verdict} |")
-            continue
-        lines.append(f"| {r.check} | {r.a} | {r.b} | {r.n_cells} | {r.mean_a * 100:.1f} | {r.mean_b * 100:.1f} | "
-                     f"{r.diff * 100:+.1f} [{r.ci_low * 100:+.1f}, {r.ci_high * 100:+.1f}] | {r.verdict} |")
+    lines += _comparison_lines(checks, "check")
     return "\n".join(lines) + "\n"
 
 
