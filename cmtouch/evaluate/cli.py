@@ -36,7 +36,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 from torch import nn
 
 from cmtouch.evaluate import experiments as ex
@@ -44,8 +43,8 @@ from cmtouch.evaluate import experiments as ex
 if TYPE_CHECKING:
     from cmtouch.models.touch import Normalizer
 
-from cmtouch.evaluate.features import cached_features, extract_features, raw_features, stack_touch_inputs
-from cmtouch.evaluate.fewshot import FewShotConfig
+from cmtouch.evaluate.features import cached_features, raw_features, stack_touch_inputs
+from cmtouch.evaluate.fewshot import FewShotConfig, random_encoder_features
 
 BASELINES: tuple[str, ...] = ("raw", "scratch", "random")
 
@@ -256,16 +255,13 @@ def build_methods(
             for p in scratch_poolings or [headline]:
                 methods[variant_name("scratch", p, headline)] = ex.TrainedEncoder(scratch_factory(normalizer), pooling=p)
         elif name == "random":
-            if random_checkpoint is not None:
-                encoder = load_frozen_encoder(random_checkpoint)
-            else:
-                with torch.random.fork_rng(devices=[]):
-                    torch.manual_seed(ex.derive_seed(root_seed, "random-encoder"))
-                    encoder = scratch_factory(normalizer)().eval()
+            frozen = load_frozen_encoder(random_checkpoint) if random_checkpoint is not None else None
             for p in poolings:
-                feats = (cached_features(encoder, random_checkpoint, pool.inputs, cache_dir, pooling=p, device=device)
-                         if random_checkpoint is not None
-                         else extract_features(encoder, pool.inputs, pooling=p, device=device))
+                if random_checkpoint is not None and frozen is not None:
+                    feats = cached_features(frozen, random_checkpoint, pool.inputs, cache_dir, pooling=p, device=device)
+                else:
+                    feats = random_encoder_features(scratch_factory(normalizer), pool.inputs, pooling=p, device=device,
+                                                    seed=ex.derive_seed(root_seed, "random-encoder"))
                 methods[variant_name("random-frozen", p, headline)] = ex.FrozenFeatures(feats)
         else:
             assert checkpoint is not None
