@@ -390,10 +390,17 @@ def run_experiment(
                 continue
         return None
 
+    loaded: dict[str, ex.EpisodePool] = {}
+
+    def pool_of(dataset: str) -> ex.EpisodePool:  # each dataset is read (and verified) once per call
+        if dataset not in loaded:
+            loaded[dataset] = load_pool(data, dataset)
+        return loaded[dataset]
+
     if config.pooling == "auto":
         if experiment == "within":
-            headline = _choose_headline(data, datasets, objectives, ckpt_for, random_ckpt, cache, shots, seeds,
-                                        config, root_seed, out)
+            headline = _choose_headline(pool_of, datasets, objectives, ckpt_for, cache, shots, seeds, config,
+                                        root_seed, out)
         else:
             headline = feature_choice.read_choice(out)
         config = _dc.replace(config, pooling=headline)
@@ -434,7 +441,7 @@ def run_experiment(
     frames, confusions = [], {}
     if experiment == "within":
         for ds in datasets:
-            pool = load_pool(data, ds)
+            pool = pool_of(ds)
             frames.append(over_seeds(lambda seed, use: ex.run_within(
                 pool, methods_for(pool, ds, "all", seed, use, train_rows(pool)), **run_kw)))
     elif experiment == "unseen":
@@ -468,7 +475,7 @@ def run_experiment(
     return results, confusions
 
 
-def _choose_headline(data, datasets, objectives, ckpt_for, random_ckpt, cache, shots, seeds, config, root_seed, out) -> str:
+def _choose_headline(pool_of, datasets, objectives, ckpt_for, cache, shots, seeds, config, root_seed, out) -> str:
     """Chooses the headline pooling on validation carves of each dataset's training episodes (never test)."""
     import pandas as pd
 
@@ -479,7 +486,7 @@ def _choose_headline(data, datasets, objectives, ckpt_for, random_ckpt, cache, s
         raise ValueError("pooling 'auto' needs at least one objective to choose the feature with")
     frames = []
     for ds in datasets:
-        pool = load_pool(data, ds)
+        pool = pool_of(ds)
         assert pool.inputs is not None
         ck = ckpt_for(ds, "all", 0)
         by_pooling: dict[str, dict[str, np.ndarray]] = {p: {} for p in POOLINGS}
