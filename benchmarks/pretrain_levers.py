@@ -49,10 +49,10 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from cmtouch.evaluate import experiments as ex
-    from cmtouch.evaluate.cli import load_frozen_encoder, load_pool
     from cmtouch.evaluate.feature_choice import validation_pool
     from cmtouch.evaluate.features import extract_features, raw_features
     from cmtouch.evaluate.fewshot import FewShotConfig
+    from cmtouch.evaluate.run import load_frozen_encoder, load_pool
     from cmtouch.objectives.registry import learning_rate
     from cmtouch.train import PretrainConfig, checkpoint_path, load_train_episodes, pretrain
 

@@ -36,8 +36,8 @@ def test_link_release_and_pretrain_and_evaluate(tmp_path):
     assert len(linked["ycb"]) == 2 and all(p.is_symlink() for p in linked["ycb"])
     assert link_release(release, root / "data") == linked  # idempotent
 
-    from cmtouch.evaluate.cli import load_pool, run_experiment
     from cmtouch.evaluate.fewshot import FewShotConfig
+    from cmtouch.evaluate.run import load_pool, run_experiment
     from cmtouch.train import PretrainConfig, load_train_episodes, pretrain
 
     pool = load_pool(root / "data", "props")

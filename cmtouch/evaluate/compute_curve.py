@@ -21,9 +21,9 @@ import numpy as np
 import pandas as pd
 
 from cmtouch.evaluate import experiments as ex
-from cmtouch.evaluate.cli import load_frozen_encoder, load_pool, run_dir
 from cmtouch.evaluate.features import cached_features
 from cmtouch.evaluate.fewshot import FewShotConfig
+from cmtouch.evaluate.run import load_frozen_encoder, load_pool, run_dir
 from cmtouch.files import atomic_write_text
 
 
