@@ -49,6 +49,7 @@ import fnmatch
 import hashlib
 import itertools
 import json
+import os
 import re
 import sys
 import time
@@ -481,6 +482,27 @@ def _writable(path: Path, what: str) -> None:
         raise PipelineError(f"cannot create {what} {path}: {err.strerror or err}") from err
 
 
+def _socket_kernel_manager() -> type:
+    """A kernel manager whose kernels talk over Unix sockets, not TCP.
+
+    With TCP the kernel opens ports on the machine that any local user can reach, and
+    ipykernel ≥ 7 prints a warning about it into the log of every stage. The socket files
+    go to the temporary directory (short paths: a socket path is limited to ~100 bytes)
+    and are removed by jupyter_client when the kernel stops.
+    """
+    import tempfile
+
+    from jupyter_client.manager import AsyncKernelManager
+
+    class SocketKernelManager(AsyncKernelManager):
+        def __init__(self, **kwargs: Any) -> None:
+            kwargs.setdefault("transport", "ipc")
+            kwargs.setdefault("ip", os.path.join(tempfile.gettempdir(), f"cmtouch-kernel-{os.getpid()}"))
+            super().__init__(**kwargs)
+
+    return SocketKernelManager
+
+
 def execute_stage(ctx: Context, p: StagePlan, label: str) -> None:
     """Runs one planned stage with papermill and writes its record.
 
@@ -495,7 +517,8 @@ def execute_stage(ctx: Context, p: StagePlan, label: str) -> None:
     start = time.time()
     try:
         pm.execute_notebook(str(NOTEBOOKS / stage.notebook), str(p.out), parameters=stage.parameters,
-                            kernel_name=KERNEL, cwd=str(ROOT), progress_bar=False)
+                            kernel_name=KERNEL, cwd=str(ROOT), progress_bar=False,
+                            kernel_manager_class=_socket_kernel_manager())
     except pm.PapermillExecutionError as err:
         raise PipelineError(f"stage {stage.name} failed; executed notebook: {p.out}\n{err}") from err
     except OSError as err:
