@@ -44,7 +44,7 @@ import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -58,6 +58,9 @@ from cmtouch.models.vision import PAPER_CHANNELS as VISION_CHANNELS
 from cmtouch.models.vision import VisionEncoder
 from cmtouch.objectives.base import LatentBatch, Objective
 from cmtouch.objectives.registry import canonical_name, get_objective, learning_rate
+
+if TYPE_CHECKING:
+    from cmtouch.locks import DirectoryLock
 
 CHECKPOINT_FORMAT = "cmtouch.pretrain/1"
 CAMERA_KEY = "camera"
@@ -718,10 +721,6 @@ def pretrain(
     Returns:
       Path of the checkpoint at ``config.steps``.
     """
-
-    from cmtouch.files import remove_stale_temps
-    from cmtouch.locks import DirectoryLock
-
     if on_config_change not in ("error", "replace"):
         raise ValueError(f"on_config_change must be 'error' or 'replace', not {on_config_change!r}")
     out = Path(config.out_dir)
@@ -731,21 +730,10 @@ def pretrain(
         raise ValueError("pretrain: pass episodes or set config.data_dir")
     identity = run_identity(config, verify)
     _check_writable(out)
-    lock = DirectoryLock(out, name=".pretrain.lock", what="pretraining run") if main_rank else None
-    if lock is not None:
-        lock.acquire()
+    lock = _out_dir_lock(out).acquire() if main_rank else None
     try:
-        if main_rank:
-            remove_stale_temps(out, min_age=0)
-            if not resume and list_checkpoints(out):  # starting over: the old run is moved aside, never deleted
-                lock.release()  # type: ignore[union-attr]
-                _move_aside(out, "held checkpoints and --no-resume was given")
-                _check_writable(out)
-                lock = DirectoryLock(out, name=".pretrain.lock", what="pretraining run").acquire()
-            elif resume and on_config_change == "replace" and _move_aside_if_incompatible(out, config, identity):
-                lock.release()  # type: ignore[union-attr]
-                _check_writable(out)
-                lock = DirectoryLock(out, name=".pretrain.lock", what="pretraining run").acquire()
+        if lock is not None:
+            lock = _prepare_out_dir(lock, out, config, identity, resume=resume, on_config_change=on_config_change)
         return _pretrain_locked(config, episodes, out, identity, resume=resume, progress=progress, verify=verify,
                                 distributed=distributed)
     finally:
@@ -753,15 +741,40 @@ def pretrain(
             lock.release()
 
 
+def _out_dir_lock(out: Path) -> DirectoryLock:
+    from cmtouch.locks import DirectoryLock
+
+    return DirectoryLock(out, name=".pretrain.lock", what="pretraining run")
+
+
+def _prepare_out_dir(lock: DirectoryLock, out: Path, config: PretrainConfig, identity: Mapping[str, Any], *,
+                     resume: bool, on_config_change: str) -> DirectoryLock:
+    """Readies the locked ``out`` (rank 0): stale temporaries go, and an old run is moved aside (never
+    deleted) when ``resume`` is False or, with ``on_config_change="replace"``, its config, data or code differ.
+
+    Returns:
+      The lock held on ``out``: ``lock``, or a new one on the fresh directory when the old one moved.
+    """
+    from cmtouch.files import remove_stale_temps
+
+    remove_stale_temps(out, min_age=0)
+    if not resume and list_checkpoints(out):
+        lock.release()
+        _move_aside(out, "held checkpoints and --no-resume was given")
+    elif resume and on_config_change == "replace" and _move_aside_if_incompatible(out, config, identity):
+        lock.release()
+    else:
+        return lock
+    _check_writable(out)
+    return _out_dir_lock(out).acquire()
+
+
 def _pretrain_locked(config: PretrainConfig, episodes: Sequence[Mapping[str, Any]] | None, out: Path,
                      identity: Mapping[str, Any], *, resume: bool, progress: bool, distributed: bool | None,
                      verify: bool = True) -> Path:
     """The run itself, with ``out`` locked and validated (see ``pretrain``)."""
-    from tqdm.auto import tqdm
-
     final = checkpoint_path(out, config.steps)
-    existing = list_checkpoints(out) if resume else []
-    existing = [(s, p) for s, p in existing if s <= config.steps]
+    existing = [(s, p) for s, p in (list_checkpoints(out) if resume else []) if s <= config.steps]
     if existing and existing[-1][0] == config.steps:
         _compatible(load_checkpoint(final), config, final, identity)
         return final
@@ -772,108 +785,11 @@ def _pretrain_locked(config: PretrainConfig, episodes: Sequence[Mapping[str, Any
         torch.cuda.set_device(device)
     configure_cpu(config.num_threads)
     try:
-        if episodes is None:
-            assert config.data_dir is not None
-            episodes = load_train_episodes(config.data_dir, config.classes, config.test_per_class, config.split_seed,
-                                           verify=verify)
-        elif config.classes is not None:
-            wanted = set(config.classes)
-            episodes = [ep for ep in episodes if int(ep["object_id"]) in wanted]
-        source = EpisodeBatches(episodes, config.batch_size, config.seq_len, config.vision_steps,
-                                config.seed, dist_info.rank, config.touch_keys)
-        if source.frame_shape != (config.image_size, config.image_size, 3):
-            raise ValueError(f"pretrain: frames are {source.frame_shape}, config.image_size is {config.image_size}")
-
-        ckpt = load_checkpoint(existing[-1][1]) if existing else None
-        if ckpt is not None:
-            _compatible(ckpt, config, existing[-1][1], identity)
-            normalizer = Normalizer(ckpt["normalizer"]["mean"], ckpt["normalizer"]["std"])
-        else:
-            normalizer = Normalizer.from_arrays(source.touch)
-        torch.manual_seed(config.seed)  # same init on every rank and every run
-        model = CrossModalModel(config, normalizer).to(device)
-        optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
-        history: list[tuple[int, float, float]] = []
-        start, elapsed = 0, 0.0
-        if ckpt is not None:
-            model.load_state_dict(ckpt["model"])
-            optimizer.load_state_dict(ckpt["optimizer"])
-            _set_rng_state(ckpt["rng"])
-            start = int(ckpt["step"])
-            elapsed = float(ckpt["elapsed"])
-            history = [(int(r[0]), float(r[1]), float(r[2])) for r in ckpt["history"].tolist()]
-        train_model: nn.Module = model
-        if dist_info.world_size > 1 or dist_info.initialized_here:
-            from torch.nn.parallel import DistributedDataParallel
-
-            train_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-        is_main = dist_info.rank == 0
-        model.train()
-
-        pending: list[tuple[int, torch.Tensor, float]] = []
-
-        def flush() -> None:
-            history.extend((s, float(l.item()), sec) for s, l, sec in pending)
-            pending.clear()
-
-        def save(step: int) -> None:
-            flush()
-            if not is_main:
-                return
-            state = {
-                "format": CHECKPOINT_FORMAT,
-                "step": step,
-                "config": config.to_dict(),
-                "identity": dict(identity),
-                "precision": precision,
-                "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "rng": _rng_state(),
-                "normalizer": normalizer.stats(),
-                "history": torch.tensor(history, dtype=torch.float64).reshape(-1, 3),
-                "elapsed": elapsed,
-            }
-            buf = io.BytesIO()
-            torch.save(state, buf)
-            atomic_write_bytes(checkpoint_path(out, step), buf.getvalue())
-            write_loss_csv(out / "loss.csv", history)
-            periodic = [(s, p) for s, p in list_checkpoints(out) if s != config.steps and s not in config.keep_steps]
-            for _, p in periodic[: max(0, len(periodic) - config.keep_checkpoints)]:
-                with contextlib.suppress(FileNotFoundError):
-                    p.unlink()
-
-        precision = resolve_precision(config.precision, device)
-        autocast = (torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16"
-                    else contextlib.nullcontext())
-        if start == 0 and 0 in config.keep_steps:
-            save(0)  # the untrained encoder: the compute curve's step 0 (the frozen random baseline, same init)
-        bar = tqdm(total=config.steps, initial=start, disable=not (progress and is_main),
-                   desc=f"pretrain {config.objective}", unit="step", dynamic_ncols=True)
-        t0 = time.perf_counter()
-        try:
-            for step, hb in _prefetched(source, start + 1, config.steps, config.prefetch, device.type == "cuda"):
-                touch = hb.touch.to(device, non_blocking=True)
-                v_steps = hb.v_steps  # stays on the host: pair sampling and index checks run there, no device syncs
-                frames = hb.frames.to(device, non_blocking=True)
-                with autocast:
-                    loss = train_model(touch, v_steps, frames, _pair_generator(config.seed, dist_info.rank, step))
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-                elapsed_now = elapsed + time.perf_counter() - t0
-                pending.append((step, loss.detach().float(), elapsed_now))
-                bar.update(1)
-                if step % 10 == 0 or step == config.steps:  # a host sync, so not every step
-                    value = loss.item()
-                    if not np.isfinite(value):
-                        raise FloatingPointError(f"pretrain: loss is {value} at step {step} ({config.objective})")
-                    bar.set_postfix(loss=f"{value:.4f}")
-                if step == config.steps or step in config.keep_steps or (config.ckpt_every and step % config.ckpt_every == 0):
-                    elapsed, t0 = elapsed_now, time.perf_counter()
-                    save(step)
-        finally:
-            bar.close()
-        if is_main:
+        source = _batch_source(config, episodes, dist_info.rank, verify)
+        run = _Run(config, out, identity, device, dist_info)
+        state = run.restore(source, existing[-1][1] if existing else None)
+        run.train(state, source, progress)
+        if run.is_main:
             with contextlib.suppress(Exception):  # a plot must never fail a finished run
                 plot_loss_curve(out / "loss.csv")
         return final
@@ -882,6 +798,169 @@ def _pretrain_locked(config: PretrainConfig, episodes: Sequence[Mapping[str, Any
             import torch.distributed as dist
 
             dist.destroy_process_group()
+
+
+def _batch_source(config: PretrainConfig, episodes: Sequence[Mapping[str, Any]] | None, rank: int,
+                  verify: bool) -> EpisodeBatches:
+    """The run's batches: of ``episodes`` (kept to ``config.classes``), or of ``config.data_dir``'s train split."""
+    if episodes is None:
+        assert config.data_dir is not None
+        episodes = load_train_episodes(config.data_dir, config.classes, config.test_per_class, config.split_seed,
+                                       verify=verify)
+    elif config.classes is not None:
+        wanted = set(config.classes)
+        episodes = [ep for ep in episodes if int(ep["object_id"]) in wanted]
+    source = EpisodeBatches(episodes, config.batch_size, config.seq_len, config.vision_steps,
+                            config.seed, rank, config.touch_keys)
+    if source.frame_shape != (config.image_size, config.image_size, 3):
+        raise ValueError(f"pretrain: frames are {source.frame_shape}, config.image_size is {config.image_size}")
+    return source
+
+
+@dataclass
+class _TrainingState:
+    """What a checkpoint restores besides the global RNG states.
+
+    ``elapsed`` is the training time up to the last checkpoint; ``pending``
+    holds the losses of the steps since then, still on the device (reading
+    them every step would sync it), until ``flush`` moves them to ``history``.
+    """
+
+    model: CrossModalModel
+    optimizer: torch.optim.Optimizer
+    normalizer: Normalizer
+    step: int = 0
+    elapsed: float = 0.0
+    history: list[tuple[int, float, float]] = field(default_factory=list)
+    pending: list[tuple[int, torch.Tensor, float]] = field(default_factory=list)
+
+    def flush(self) -> None:
+        """Moves the pending losses to ``history`` (step, loss, seconds)."""
+        self.history.extend((s, float(loss.item()), sec) for s, loss, sec in self.pending)
+        self.pending.clear()
+
+
+class _Run:
+    """One run in its locked ``out_dir``: restores its state, trains it and writes its checkpoints.
+
+    Args:
+      config: the run.
+      out: its output directory.
+      identity: what its checkpoints are bound to (``run_identity``).
+      device: where it trains.
+      dist_info: this process's place in the process group.
+    """
+
+    def __init__(self, config: PretrainConfig, out: Path, identity: Mapping[str, Any], device: torch.device,
+                 dist_info: DistInfo) -> None:
+        self.config, self.out, self.identity = config, out, identity
+        self.device, self.dist_info = device, dist_info
+        self.is_main = dist_info.rank == 0  # the rank that writes checkpoints and the loss curve
+        self.precision = resolve_precision(config.precision, device)
+
+    def restore(self, source: EpisodeBatches, latest: Path | None) -> _TrainingState:
+        """The state to train from: the checkpoint ``latest`` (checked against this run), or a fresh
+        model (seeded by ``config.seed``, the same on every rank) with the normaliser fitted on ``source``."""
+        config = self.config
+        ckpt = None
+        if latest is not None:
+            ckpt = load_checkpoint(latest)
+            _compatible(ckpt, config, latest, self.identity)
+            normalizer = Normalizer(ckpt["normalizer"]["mean"], ckpt["normalizer"]["std"])
+        else:
+            normalizer = Normalizer.from_arrays(source.touch)
+        torch.manual_seed(config.seed)  # same init on every rank and every run
+        model = CrossModalModel(config, normalizer).to(self.device)
+        optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+        state = _TrainingState(model, optimizer, normalizer)
+        if ckpt is not None:
+            model.load_state_dict(ckpt["model"])
+            optimizer.load_state_dict(ckpt["optimizer"])
+            _set_rng_state(ckpt["rng"])
+            state.step = int(ckpt["step"])
+            state.elapsed = float(ckpt["elapsed"])
+            state.history = [(int(r[0]), float(r[1]), float(r[2])) for r in ckpt["history"].tolist()]
+        return state
+
+    def save(self, state: _TrainingState, step: int) -> None:
+        """Checkpoints ``state`` at ``step``: every rank flushes its losses, rank 0 writes the checkpoint
+        (atomically) and ``loss.csv``, and drops periodic checkpoints beyond ``keep_checkpoints``."""
+        state.flush()
+        if not self.is_main:
+            return
+        config = self.config
+        ckpt = {
+            "format": CHECKPOINT_FORMAT,
+            "step": step,
+            "config": config.to_dict(),
+            "identity": dict(self.identity),
+            "precision": self.precision,
+            "model": state.model.state_dict(),
+            "optimizer": state.optimizer.state_dict(),
+            "rng": _rng_state(),
+            "normalizer": state.normalizer.stats(),
+            "history": torch.tensor(state.history, dtype=torch.float64).reshape(-1, 3),
+            "elapsed": state.elapsed,
+        }
+        buf = io.BytesIO()
+        torch.save(ckpt, buf)
+        atomic_write_bytes(checkpoint_path(self.out, step), buf.getvalue())
+        write_loss_csv(self.out / "loss.csv", state.history)
+        periodic = [(s, p) for s, p in list_checkpoints(self.out) if s != config.steps and s not in config.keep_steps]
+        for _, p in periodic[: max(0, len(periodic) - config.keep_checkpoints)]:
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+
+    def _saves_at(self, step: int) -> bool:
+        config = self.config
+        return step == config.steps or step in config.keep_steps or bool(config.ckpt_every and step % config.ckpt_every == 0)
+
+    def train(self, state: _TrainingState, source: EpisodeBatches, progress: bool) -> None:
+        """Trains ``state`` from its step to ``config.steps``, checkpointing on the way.
+
+        Raises:
+          FloatingPointError: the loss is not finite (checked every 10 steps: a host sync).
+        """
+        from tqdm.auto import tqdm
+
+        config, device, rank = self.config, self.device, self.dist_info.rank
+        train_model: nn.Module = state.model
+        if self.dist_info.world_size > 1 or self.dist_info.initialized_here:
+            from torch.nn.parallel import DistributedDataParallel
+
+            train_model = DistributedDataParallel(state.model, device_ids=[device.index] if device.type == "cuda" else None)
+        state.model.train()
+        autocast = (torch.autocast(device.type, dtype=torch.bfloat16) if self.precision == "bf16"
+                    else contextlib.nullcontext())
+        if state.step == 0 and 0 in config.keep_steps:
+            self.save(state, 0)  # the untrained encoder: the compute curve's step 0 (the frozen random baseline, same init)
+        bar = tqdm(total=config.steps, initial=state.step, disable=not (progress and self.is_main),
+                   desc=f"pretrain {config.objective}", unit="step", dynamic_ncols=True)
+        t0 = time.perf_counter()
+        try:
+            for step, hb in _prefetched(source, state.step + 1, config.steps, config.prefetch, device.type == "cuda"):
+                touch = hb.touch.to(device, non_blocking=True)
+                v_steps = hb.v_steps  # stays on the host: pair sampling and index checks run there, no device syncs
+                frames = hb.frames.to(device, non_blocking=True)
+                with autocast:
+                    loss = train_model(touch, v_steps, frames, _pair_generator(config.seed, rank, step))
+                state.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                state.optimizer.step()
+                state.step = step
+                elapsed_now = state.elapsed + time.perf_counter() - t0
+                state.pending.append((step, loss.detach().float(), elapsed_now))
+                bar.update(1)
+                if step % 10 == 0 or step == config.steps:  # a host sync, so not every step
+                    value = loss.item()
+                    if not np.isfinite(value):
+                        raise FloatingPointError(f"pretrain: loss is {value} at step {step} ({config.objective})")
+                    bar.set_postfix(loss=f"{value:.4f}")
+                if self._saves_at(step):
+                    state.elapsed, t0 = elapsed_now, time.perf_counter()
+                    self.save(state, step)
+        finally:
+            bar.close()
 
 
 # ----------------------------------------------------------------------------
