@@ -43,7 +43,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from cmtouch.collect.policies import Policy, register_policy
+from cmtouch.collect.policies import Policy
 from cmtouch.sim.env import KEY_POS, KEY_TOUCH, KEY_VEL
 from cmtouch.sim.hand import NUM_ACTUATORS
 
@@ -597,5 +597,3 @@ class MPOPolicy(Policy):
         mean, std = mean[0].double().numpy(), std[0].double().numpy()
         return mean + self.std_scale * std * self.rng.normal(size=NUM_ACTUATORS)
 
-
-register_policy("mpo", MPOPolicy)

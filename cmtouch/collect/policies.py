@@ -10,6 +10,7 @@ index.
 from __future__ import annotations
 
 import abc
+import importlib
 from collections.abc import Callable
 
 import dm_env
@@ -188,20 +189,24 @@ _ACTUATED_JOINTS = np.array([0, 1, 2, 3, 4, 6, 7, 8, 10, 11, 12, 14, 15, 16, 17,
 #: best policy measured by the exploration study (docs/informativeness.md).
 DEFAULT_POLICY = "mpo"
 
-_REGISTRY: dict[str, Callable[..., Policy]] = {
+#: Policy constructors by name. The MPO agent is named by where it lives
+#: ("module:class") and imported only when built: it needs torch, and it
+#: imports this module (for :class:`Policy`), so naming it here keeps the
+#: import graph a tree.
+_REGISTRY: dict[str, Callable[..., Policy] | str] = {
     "random": RandomPolicy,
     "scripted": ScriptedGraspPolicy,
+    "mpo": "cmtouch.collect.mpo:MPOPolicy",
 }
 
 
 def register_policy(name: str, factory: Callable[..., Policy]) -> None:
-    """Adds a policy constructor to the registry (e.g. the MPO agent)."""
+    """Adds a policy constructor to the registry (tests, experiments)."""
     _REGISTRY[name] = factory
 
 
 def policy_names() -> list[str]:
     """Names accepted by :func:`make_policy`."""
-    _load_optional()
     return sorted(_REGISTRY)
 
 
@@ -211,15 +216,10 @@ def make_policy(name: str, **kwargs) -> Policy:
     Raises:
       ValueError: for an unknown name (the message lists the valid ones).
     """
-    _load_optional()
     if name not in _REGISTRY:
         raise ValueError(f"unknown policy {name!r}; valid: {', '.join(sorted(_REGISTRY))}")
-    return _REGISTRY[name](**kwargs)
-
-
-def _load_optional() -> None:
-    # The MPO agent registers itself on import (torch is only needed for it).
-    try:
-        import cmtouch.collect.mpo  # noqa: F401
-    except ImportError:
-        pass
+    factory = _REGISTRY[name]
+    if isinstance(factory, str):
+        module, _, attribute = factory.partition(":")
+        factory = getattr(importlib.import_module(module), attribute)
+    return factory(**kwargs)
