@@ -11,6 +11,7 @@ import torch
 from cmtouch.collect import informativeness as inf
 from cmtouch.collect.policies import (
     BLIND_KEYS,
+    FlexExtendCyclePolicy,
     Policy,
     RandomPolicy,
     ScriptedGraspPolicy,
@@ -42,6 +43,25 @@ def test_registry_names_and_unknown_name_error():
     with pytest.raises(ValueError, match="unknown policy 'nope'.*random.*scripted"):
         make_policy("nope")
     assert isinstance(make_policy("scripted", noise=0.1), ScriptedGraspPolicy)
+
+
+def test_flex_extend_cycle_alternates_and_matches_notebook_00s_former_inline_policy():
+    policy = FlexExtendCyclePolicy(half_period=45, noise=0.3)
+    policy.reset(7)
+    ts = dm_env.restart(_fake_obs(np.random.default_rng(0), True))
+    actions = np.stack([policy(ts) for _ in range(100)])
+    # The policy notebook 00 defined inline, by its joint indices, as the env applied it (clipped to ±2).
+    rng = np.random.default_rng(7)
+    flex = np.zeros(20)
+    flex[[3, 4, 6, 7, 9, 10, 13, 14, 16]] = 1.0
+    inline = [(1.0 if (t // 45) % 2 == 0 else -1.0) * flex + rng.normal(0, 0.3, 20) for t in range(100)]
+    assert np.array_equal(actions, np.clip(inline, -2.0, 2.0))
+    noiseless = FlexExtendCyclePolicy(half_period=3, noise=0.0)
+    noiseless.reset(0)
+    signs = [noiseless(ts)[3] for _ in range(7)]
+    assert signs == [1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 1.0]
+    with pytest.raises(ValueError):
+        FlexExtendCyclePolicy(half_period=0)
 
 
 def test_register_policy_adds_a_name():

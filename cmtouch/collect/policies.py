@@ -174,6 +174,37 @@ class ScriptedGraspPolicy(Policy):
         return v + self.ou
 
 
+class FlexExtendCyclePolicy(Policy):
+    """Flexes every digit for ``half_period`` steps, extends it for as long, and so on; plus noise.
+
+    The flexing actuators are those of :data:`_DIGIT_FLEXORS` (J2 and J1 of
+    the four fingers, THJ3 of the thumb), commanded at +1 rad/s while
+    flexing and −1 rad/s while extending; every actuator gets Gaussian noise
+    of ``noise`` rad/s. Blind to contact: a picture of the hand opening and
+    closing round the object (notebook 00), not an exploration agent.
+
+    Args:
+      half_period: control steps of each flexing or extending phase.
+      noise: standard deviation (rad/s) of the noise on every command.
+      max_velocity: the action bound.
+    """
+
+    name = "flex-extend"
+
+    def __init__(self, half_period: int = 45, noise: float = 0.3, max_velocity: float = 2.0):
+        super().__init__(max_velocity)
+        if half_period < 1 or noise < 0:
+            raise ValueError(f"need half_period ≥ 1 and noise ≥ 0, got {half_period}, {noise}")
+        self.half_period = half_period
+        self.noise = noise
+        self.flexors = np.zeros(NUM_ACTUATORS)
+        self.flexors[[j for joints in _DIGIT_FLEXORS for j in joints]] = 1.0
+
+    def act(self, observation: dict) -> np.ndarray:
+        direction = 1.0 if (self.t // self.half_period) % 2 == 0 else -1.0
+        return direction * self.flexors + self.rng.normal(0, self.noise, NUM_ACTUATORS)
+
+
 #: Flexing actuators of each digit, in fingertip order: (J2, J1) of ff, mf,
 #: rf, lf, and THJ3 (opposition flexion) of the thumb.
 _DIGIT_FLEXORS = ((3, 4), (6, 7), (9, 10), (13, 14), (16,))
