@@ -27,6 +27,7 @@ from cmtouch.collect.runner import (
     shard_paths,
 )
 from cmtouch.data import schema
+from cmtouch.data.objects import NUM_CLASSES
 from cmtouch.data.tfrecord import read_episodes
 
 TINY = {"dataset": "props", "per_class": 2, "classes": (0, 5, 7), "episode_steps": 8, "render": False,
@@ -51,7 +52,7 @@ def reference(tmp_path_factory) -> str:
 
 def test_index_identity_round_trip_and_stability():
     for dataset in ("props", "ycb"):
-        n = cfg.NUM_CLASSES[dataset]
+        n = NUM_CLASSES[dataset]
         seen = set()
         for c in range(n):
             for k in range(130):

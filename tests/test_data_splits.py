@@ -1,4 +1,4 @@
-"""Tests of cmtouch.data.splits: object sets, poses, splits, N-shot subsets, release names."""
+"""Tests of cmtouch.data.splits: (object, pose) cells, splits, N-shot subsets, release names."""
 
 from __future__ import annotations
 
@@ -8,54 +8,7 @@ import pytest
 from cmtouch.data import splits
 
 
-def test_props_sets_partition_the_48_classes():
-    s1, s2 = splits.object_set("props", "set1"), splits.object_set("props", "set2")
-    assert len(s1) == len(s2) == 24 and not set(s1) & set(s2)
-    assert sorted(s1 + s2) == list(range(48)) == list(splits.object_set("props"))
-    assert s1[:3] == (29, 4, 26) and s2[-2:] == (0, 44)  # SPEC §2 order.
-
-
-def test_ycb_sets_and_names():
-    assert splits.object_set("ycb", "set1") == (0, 1, 2, 3, 4)
-    assert splits.object_set("ycb", "set2") == (5, 6, 7, 8, 9)
-    set1_names = {"banana", "bleach", "cracker box", "driller", "mug"}  # SPEC §2 words.
-    assert {splits.ycb_object_id(n) for n in set1_names} == set(splits.YCB_SET1)
-    set2_names = {"mustard bottle", "pitcher", "potted meat", "scissors", "sugar box"}
-    assert {splits.ycb_object_id(n) for n in set2_names} == set(splits.YCB_SET2)
-    assert splits.ycb_object_id("021_bleach_cleanser") == 1
-    assert splits.ycb_object_id("035_power_drill") == 3
-    assert splits.ycb_object_id("Potted-Meat-Can") == 7
-    assert splits.ycb_object_id(9) == 9
-    with pytest.raises(ValueError, match="unknown YCB object 'apple'"):
-        splits.ycb_object_id("apple")
-    with pytest.raises(ValueError, match="outside 0..9"):
-        splits.ycb_object_id(10)
-    with pytest.raises(ValueError, match="unknown object set"):
-        splits.object_set("ycb", "set3")
-    with pytest.raises(ValueError, match="unknown dataset"):
-        splits.object_set("shapes")
-    assert splits.complement_set("set1") == "set2"
-
-
-def test_pose_ids():
-    assert splits.NUM_POSES == 60
-    assert splits.pose_id(-150, -30) == 0
-    assert splits.pose_id(-150, 30) == 4
-    assert splits.pose_id(0, 0) == 5 * 5 + 2
-    assert splits.pose_id(180, 30) == splits.pose_id(-180, 30) == 59
-    assert splits.pose_id(390, 15) == splits.pose_id(30, 15)
-    seen = set()
-    for pid in range(60):
-        rot, tilt = splits.pose_angles(pid)
-        assert splits.pose_id(rot, tilt) == pid
-        seen.add((rot, tilt))
-    assert len(seen) == 60
-    with pytest.raises(ValueError, match="rotation 45"):
-        splits.pose_id(45, 0)
-    with pytest.raises(ValueError, match="tilt 10"):
-        splits.pose_id(0, 10)
-    with pytest.raises(ValueError, match="pose id 60"):
-        splits.pose_angles(60)
+def test_pose_cell_labels():
     labels = splits.pose_cell_labels([0, 2, 9], [0, 59, 7])
     assert labels.tolist() == [0, 2 * 60 + 59, 9 * 60 + 7]
 

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from cmtouch.data.objects import NUM_PROPS_CLASSES
 from cmtouch.sim import props
 from cmtouch.sim.env import HandPhysics
 from cmtouch.sim.probing import press_fingertip
@@ -12,6 +13,7 @@ from cmtouch.sim.scene import build_scene
 def test_class_id_round_trip_covers_0_to_47():
     ids = [props.class_id(p.shape, p.size_index, p.soft) for p in props.all_props()]
     assert ids == list(range(48))
+    assert props.NUM_PROPS == NUM_PROPS_CLASSES  # the construction makes the data layer's class count
     assert props.prop(0).name == "rigid_cube_30mm"
     assert props.prop(1).soft and props.prop(1).shape == "cube"
     assert props.prop(47) == props.Prop(47, "ellipsoid", 5, True)

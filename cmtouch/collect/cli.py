@@ -20,6 +20,7 @@ import sys
 
 from cmtouch.collect import config as cfg
 from cmtouch.collect.config import CollectConfig
+from cmtouch.data.objects import NUM_CLASSES
 
 __all__ = ["build_parser", "config_from_args", "main"]
 
@@ -27,7 +28,7 @@ __all__ = ["build_parser", "config_from_args", "main"]
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``cmtouch collect``."""
     p = argparse.ArgumentParser(prog="cmtouch collect", description=__doc__.split("\n")[0])
-    p.add_argument("--dataset", required=True, choices=sorted(cfg.NUM_CLASSES), help="props (48) or ycb (10 × 60 poses)")
+    p.add_argument("--dataset", required=True, choices=sorted(NUM_CLASSES), help="props (48) or ycb (10 × 60 poses)")
     p.add_argument("--per-class", type=int, help="episodes per class (YCB: spread evenly over the 60 poses)")
     p.add_argument("--per-pose", type=int, help="YCB: episodes per (object, pose) cell (= --per-class 60·M)")
     p.add_argument("--out", required=True, help="dataset directory (created; rerun into it to resume or grow)")

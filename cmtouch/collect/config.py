@@ -42,12 +42,9 @@ import re
 from collections.abc import Iterable, Sequence
 from typing import Any
 
-from cmtouch.data import splits
+from cmtouch.data import objects
+from cmtouch.data.objects import NUM_CLASSES, NUM_POSES
 
-#: Datasets and their full class counts (the id layout uses the full count).
-NUM_CLASSES: dict[str, int] = {"props": splits.NUM_PROPS_CLASSES, "ycb": splits.NUM_YCB_CLASSES}
-#: YCB poses per object.
-NUM_POSES = splits.NUM_POSES
 #: Stride of the YCB pose sequence (coprime to 60; see the module doc).
 POSE_STRIDE = 7
 #: Codes mixed into every episode seed so props and YCB streams never collide.
@@ -108,15 +105,15 @@ def parse_classes(dataset: str, spec: str | Iterable[int | str] | None) -> tuple
     n = NUM_CLASSES[dataset]
     for item in items:
         text = str(item).strip().lower()
-        if text in splits.OBJECT_SETS[dataset]:
-            out.update(splits.object_set(dataset, text))
+        if text in objects.OBJECT_SETS[dataset]:
+            out.update(objects.object_set(dataset, text))
         elif re.fullmatch(r"-?\d+", text):
             value = int(text)
             if not 0 <= value < n:
                 raise ValueError(f"{dataset} class id {value} outside 0..{n - 1}")
             out.add(value)
         elif dataset == "ycb":
-            out.add(splits.ycb_object_id(str(item)))
+            out.add(objects.ycb_object_id(str(item)))
         else:
             raise ValueError(f"unknown props class {item!r}: give ids 0..{n - 1} or all/set1/set2")
     return tuple(sorted(out))
@@ -359,8 +356,6 @@ __all__ = [
     "DEFAULT_SHARD_SIZE",
     "DEFAULT_TEST_PER_CLASS",
     "LAYOUT_VERSION",
-    "NUM_CLASSES",
-    "NUM_POSES",
     "POSE_STRIDE",
     "CollectConfig",
     "cell_counts",

@@ -484,9 +484,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
-    from cmtouch.data import splits
+    from cmtouch.data.objects import object_set
 
-    classes = list(splits.object_set(a.dataset, "all")) if a.classes == "all" else [int(c) for c in a.classes.split(",")]
+    classes = list(object_set(a.dataset, "all")) if a.classes == "all" else [int(c) for c in a.classes.split(",")]
     shots = [int(s) for s in a.shots.split(",")]
     if max(shots) + a.test > a.per_class:
         p.error(f"--shots up to {max(shots)} need --per-class >= {max(shots) + a.test}")

@@ -41,6 +41,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from cmtouch.collect import config as cfg
+from cmtouch.data.objects import NUM_CLASSES, NUM_POSES
 from cmtouch.files import atomic_write_text
 
 MANIFEST_NAME = "manifest.json"
@@ -320,9 +321,9 @@ class Manifest:
             },
             "layout": {
                 "version": cfg.LAYOUT_VERSION,
-                "num_classes": cfg.NUM_CLASSES[dataset],
+                "num_classes": NUM_CLASSES[dataset],
                 "episode_index": "k * num_classes + class_id (k = the episode's sequence index in its class)",
-                "pose": f"({cfg.POSE_STRIDE} * k) mod {cfg.NUM_POSES}, repetition k // {cfg.NUM_POSES}"
+                "pose": f"({cfg.POSE_STRIDE} * k) mod {NUM_POSES}, repetition k // {NUM_POSES}"
                 if dataset == "ycb" else "-1 (props)",
                 "shard": "one class, k in [start, end), in k order; blocks of shard_size",
             },

@@ -703,7 +703,7 @@ def shard_paths(out_dir: str | os.PathLike[str], manifest: Manifest | None = Non
     Args:
       out_dir: the directory.
       manifest: its manifest (read when None).
-      classes: class ids to keep (all when None) — e.g. ``splits.PROPS_SET1``.
+      classes: class ids to keep (all when None) — e.g. ``objects.PROPS_SET1``.
 
     Returns:
       Sorted paths.

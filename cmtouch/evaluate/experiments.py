@@ -43,6 +43,7 @@ import pandas as pd
 from torch import nn
 
 from cmtouch.data import splits
+from cmtouch.data.objects import OBJECT_SETS, YCB_NAMES
 from cmtouch.evaluate.fewshot import FewShotConfig, fewshot_encoder, fewshot_frozen
 from cmtouch.evaluate.probes import knn, linear_probe
 from cmtouch.files import atomic_write_bytes
@@ -50,14 +51,6 @@ from cmtouch.files import atomic_write_bytes
 SHOTS: tuple[int, ...] = (1, 3, 5, 10, 25, 50, 100)
 EXPERIMENTS: tuple[str, ...] = ("within", "unseen", "cross", "pose")
 DATASETS: tuple[str, ...] = ("props", "ycb")
-N_CLASSES: dict[str, int] = {"props": 48, "ycb": 10}
-N_POSES = 60
-
-# SPEC §2 / §7 object sets and YCB names, from the data layer (one definition).
-PROPS_SET1: tuple[int, ...] = splits.PROPS_SET1
-PROPS_SET2: tuple[int, ...] = splits.PROPS_SET2
-YCB_OBJECTS: tuple[str, ...] = splits.YCB_NAMES
-OBJECT_SETS: dict[str, dict[str, tuple[int, ...]]] = splits.OBJECT_SETS
 
 RESULT_COLUMNS: tuple[str, ...] = (
     "experiment", "source", "target", "object", "method", "shot", "seed",
@@ -422,14 +415,14 @@ def run_pose(
     ids = sorted(np.unique(obj).tolist()) if objects is None else list(objects)
     frames = []
     for i in ids:
-        if not 0 <= i < len(YCB_OBJECTS):
-            raise ValueError(f"YCB object id {i} outside 0..{len(YCB_OBJECTS) - 1}")
+        if not 0 <= i < len(YCB_NAMES):
+            raise ValueError(f"YCB object id {i} outside 0..{len(YCB_NAMES) - 1}")
         rows = np.flatnonzero(obj == i)
         if rows.size == 0:
-            raise ValueError(f"pool has no episodes of YCB object {i} ({YCB_OBJECTS[i]})")
+            raise ValueError(f"pool has no episodes of YCB object {i} ({YCB_NAMES[i]})")
         frames.append(run_task(experiment="pose", source=set_name("ycb", "all"), target=set_name("ycb", "pose"),
                                pool=pool, labels=np.asarray(pool.orientation_id), rows=rows, methods=methods,
-                               object_name=YCB_OBJECTS[i], confusions=confusions, **kwargs))
+                               object_name=YCB_NAMES[i], confusions=confusions, **kwargs))
     return pd.concat(frames, ignore_index=True)
 
 

@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from torch import nn
 
+from cmtouch.data.objects import OBJECT_SETS
 from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate.features import cached_features, raw_features, stack_touch_inputs
 from cmtouch.evaluate.fewshot import FewShotConfig, random_encoder_features
@@ -403,7 +404,7 @@ def run_experiment(
         for ds in datasets:
             pool = load_pool(data, ds)
             frames.append(over_seeds(lambda seed, use: ex.run_unseen(pool, {
-                src: methods_for(pool, ds, src, seed, use, train_rows(pool, ex.OBJECT_SETS[ds][src]))
+                src: methods_for(pool, ds, src, seed, use, train_rows(pool, OBJECT_SETS[ds][src]))
                 for src in ("set1", "set2")}, **run_kw)))
     elif experiment == "cross":
         for src in datasets:

@@ -30,6 +30,7 @@ import mujoco
 import numpy as np
 from dm_env import specs
 
+from cmtouch.data.objects import NUM_POSES, NUM_YCB_CLASSES, ycb_object_id
 from cmtouch.sim import props as props_lib
 from cmtouch.sim.hand import NUM_ACTUATORS, NUM_FINGERS, NUM_JOINTS
 from cmtouch.sim.scene import (
@@ -234,14 +235,12 @@ class ExplorationTask:
             self.object_ids = [props_lib.prop(int(i)).class_id for i in ids]
             self.pose_ids = [-1]
         else:
-            from cmtouch.sim import ycb
-
-            ids = config.objects if config.objects is not None else range(10)
-            self.object_ids = [ycb.ycb_object_id(i) for i in ids]
-            self.pose_ids = list(config.poses) if config.poses is not None else list(range(60))
+            ids = config.objects if config.objects is not None else range(NUM_YCB_CLASSES)
+            self.object_ids = [ycb_object_id(i) for i in ids]
+            self.pose_ids = list(config.poses) if config.poses is not None else list(range(NUM_POSES))
             for p in self.pose_ids:
-                if not 0 <= int(p) < 60:
-                    raise ValueError(f"YCB pose id {p} out of range 0..59")
+                if not 0 <= int(p) < NUM_POSES:
+                    raise ValueError(f"YCB pose id {p} out of range 0..{NUM_POSES - 1}")
 
     def sample(self, rng: np.random.Generator, object_id: int | None = None,
                pose_id: int | None = None) -> EpisodeSpec:
@@ -315,9 +314,7 @@ class TouchEnv(dm_env.Environment):
         """
         rng = np.random.default_rng(seed)
         if object_id is not None and self.config.dataset == "ycb":
-            from cmtouch.sim import ycb
-
-            object_id = ycb.ycb_object_id(object_id)
+            object_id = ycb_object_id(object_id)
         self.episode = self.task.sample(rng, None if object_id is None else int(object_id), pose_id)
         self.physics = self._physics_for(self.episode.object_id)
         self.physics.reset(self.episode.position, self.episode.quat)

@@ -24,6 +24,7 @@ from functools import cache
 import mujoco
 import numpy as np
 
+from cmtouch.data.objects import ycb_object_id
 from cmtouch.sim import props as props_lib
 from cmtouch.sim.hand import HandMount, hand_spec
 
@@ -85,9 +86,7 @@ def object_key(dataset: str, obj: int | str) -> str:
     if dataset == "props":
         return f"prop:{props_lib.prop(int(obj)).class_id}"
     if dataset == "ycb":
-        from cmtouch.sim import ycb
-
-        return f"ycb:{ycb.ycb_object_id(obj)}"
+        return f"ycb:{ycb_object_id(obj)}"
     raise ValueError(f"unknown dataset {dataset!r}; valid: props, ycb")
 
 
@@ -97,9 +96,7 @@ def parse_key(key: str) -> tuple[str, int]:
     if kind == "prop":
         return "props", props_lib.prop(int(value)).class_id
     if kind == "ycb":
-        from cmtouch.sim import ycb
-
-        return "ycb", ycb.ycb_object_id(value if not value.isdigit() else int(value))
+        return "ycb", ycb_object_id(value if not value.isdigit() else int(value))
     raise ValueError(f"unknown object key {key!r}; expected 'prop:<id>' or 'ycb:<id or name>'")
 
 

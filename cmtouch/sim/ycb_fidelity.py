@@ -19,15 +19,14 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import ConvexHull, cKDTree
 
+from cmtouch.data.objects import NUM_YCB_CLASSES, ycb_object_id
 from cmtouch.sim.ycb import (
-    NUM_OBJECTS,
     YCB_MASS_KG,
     CollisionParts,
     YcbScan,
     collision_parts,
     load_scan,
     ycb_file_name,
-    ycb_object_id,
 )
 
 
@@ -419,7 +418,7 @@ def collision_report(names: Sequence[str | int] | None = None, *, samples: int =
     import pandas as pd  # Only the report needs pandas.
 
     rows = []
-    for key in names if names is not None else range(NUM_OBJECTS):
+    for key in names if names is not None else range(NUM_YCB_CLASSES):
         scan = load_scan(key)
         parts = collision_parts(scan.name)
         fid = parts_fidelity(scan.name, parts, samples=samples, seed=seed)
