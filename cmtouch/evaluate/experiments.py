@@ -159,14 +159,18 @@ def _run_one(
     name: str,
     method: FrozenFeatures | TrainedEncoder,
     pool: EpisodePool,
+    task: _TaskRows,
     train_rows: np.ndarray,
-    test_rows: np.ndarray,
-    y_train: np.ndarray,
-    y_test: np.ndarray,
-    n_classes: int,
     config: FewShotConfig,
     seed: int,
 ) -> tuple[float, np.ndarray, int, int]:
+    """Trains ``method`` on ``train_rows`` of ``task`` and scores it on the task's test rows.
+
+    Returns:
+      (accuracy, predicted dense labels of the test rows, training steps, training episodes).
+    """
+    test_rows, y_test, n_classes = task.test_rows, task.y_test, task.classes.size
+    y_train = _dense_labels(task.classes, task.labels[train_rows])
     if isinstance(method, FrozenFeatures):
         feats = np.asarray(method.features)
         if feats.shape[0] != len(pool):
@@ -187,6 +191,68 @@ def _run_one(
     r = fewshot_encoder(method.make_encoder, pool.inputs[train_rows], y_train, pool.inputs[test_rows], y_test,
                         n_classes, config=config, seed=seed)
     return r.accuracy, r.predictions, r.steps, r.n_train
+
+
+@dataclasses.dataclass(frozen=True)
+class _TaskRows:
+    """The pool rows of one few-shot task that can be scored (see ``_task_rows``).
+
+    Attributes:
+      labels: ``[N]`` integer label per pool row.
+      rows: the task's rows, without classes that have no test episode.
+      classes: their distinct labels, sorted; class ``classes[i]`` is dense label i.
+      train_pool: ``rows`` outside the test mask (where the n-shot subsets come from).
+      test_rows: ``rows`` inside the test mask, sorted.
+      y_test: dense labels of ``test_rows``.
+      min_train_count: training episodes of the smallest class (the largest feasible shot).
+    """
+
+    labels: np.ndarray
+    rows: np.ndarray
+    classes: np.ndarray
+    train_pool: np.ndarray
+    test_rows: np.ndarray
+    y_test: np.ndarray
+    min_train_count: int
+
+
+def _dense_labels(classes: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """``labels`` as dense class indices: the position of each in the sorted ``classes``."""
+    dense = {int(c): i for i, c in enumerate(classes)}
+    return np.array([dense[int(c)] for c in labels], dtype=np.int64)
+
+
+def _task_rows(pool: EpisodePool, labels: np.ndarray, rows: np.ndarray, experiment: str, target: str,
+               object_name: str) -> _TaskRows:
+    """Splits a task's ``rows`` into the training pool and the test set (see ``run_task``).
+
+    A class without held-out episodes cannot be scored: it is left out with a
+    warning (``n_classes`` in every result row says how many remain).
+
+    Raises:
+      ValueError: non-integral labels, or fewer than 2 classes with test episodes.
+    """
+    labels = np.asarray(labels)
+    if labels.dtype.kind == "f":
+        # The release stores ids as float32; accept integral floats only.
+        if not np.all(labels == np.round(labels)):
+            raise ValueError(f"{experiment} {target}: labels must be integers")
+        labels = labels.astype(np.int64)
+    rows = np.asarray(rows)
+    is_test = np.asarray(pool.is_test)
+    where = f"{experiment} {target} {object_name}"
+    missing_test = sorted(set(np.unique(labels[rows]).tolist()) - set(np.unique(labels[rows[is_test[rows]]]).tolist()))
+    if missing_test:
+        warnings.warn(f"{where}: classes {missing_test} have no test episodes; evaluating without them", stacklevel=3)
+        rows = rows[~np.isin(labels[rows], missing_test)]
+    classes = np.unique(labels[rows])
+    if classes.size < 2:
+        raise ValueError(f"{where}: need >= 2 classes with test episodes, got {classes.size}"
+                         + (f"; classes {missing_test} have no test episodes" if missing_test else ""))
+    train_pool = rows[~is_test[rows]]
+    test_rows = np.sort(rows[is_test[rows]])
+    return _TaskRows(labels, rows, classes, train_pool, test_rows, _dense_labels(classes, labels[test_rows]),
+                     min(int(np.sum(labels[train_pool] == c)) for c in classes))
 
 
 def run_task(
@@ -231,48 +297,24 @@ def run_task(
     Raises:
       ValueError: a class has no test episodes, or fewer than 2 classes.
     """
-    labels = np.asarray(labels)
-    if labels.dtype.kind == "f":
-        # The release stores ids as float32; accept integral floats only.
-        if not np.all(labels == np.round(labels)):
-            raise ValueError(f"{experiment} {target}: labels must be integers")
-        labels = labels.astype(np.int64)
-    rows = np.asarray(rows)
-    is_test = np.asarray(pool.is_test)
-    missing_test = sorted(set(np.unique(labels[rows]).tolist()) - set(np.unique(labels[rows[is_test[rows]]]).tolist()))
-    if missing_test:
-        # A class without held-out episodes cannot be scored: evaluate the
-        # others (n_classes in every row says how many) and say so.
-        warnings.warn(f"{experiment} {target} {object_name}: classes {missing_test} have no test episodes; "
-                      "evaluating without them", stacklevel=2)
-        rows = rows[~np.isin(labels[rows], missing_test)]
-    classes = np.unique(labels[rows])
-    if classes.size < 2:
-        raise ValueError(f"{experiment} {target} {object_name}: need >= 2 classes with test episodes, "
-                         f"got {classes.size}" + (f"; classes {missing_test} have no test episodes" if missing_test else ""))
-    dense = {int(c): i for i, c in enumerate(classes)}
-    train_pool = rows[~is_test[rows]]
-    test_rows = np.sort(rows[is_test[rows]])
-    y_test = np.array([dense[int(c)] for c in labels[test_rows]], dtype=np.int64)
+    from tqdm.auto import tqdm
+
+    task = _task_rows(pool, labels, rows, experiment, target, object_name)
+    labels, rows, train_pool, min_count = task.labels, task.rows, task.train_pool, task.min_train_count
     seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
     if not seed_list:
         raise ValueError("need at least one seed")
     shots = sorted({int(k) for k in shots})
     if shots[0] < 1:
         raise ValueError(f"shots must be >= 1, got {shots}")
-    counts = {c: int(np.sum(labels[train_pool] == c)) for c in dense}
-    min_count = min(counts.values())
     ms = {name: _as_method(name, m) for name, m in methods.items()}
     if not ms:
         raise ValueError("no methods to evaluate")
-    base = dict(experiment=experiment, source=source, target=target, object=object_name, n_classes=classes.size,
-                pretrain_seed=0)
+    base = dict(experiment=experiment, source=source, target=target, object=object_name, n_classes=task.classes.size,
+                n_test=task.test_rows.size, pretrain_seed=0)
     records: list[dict] = []
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=len(seed_list) * len(shots) * len(ms), desc=f"{experiment} {target} {object_name}".strip())
+    bar = tqdm(total=len(seed_list) * len(shots) * len(ms), desc=f"{experiment} {target} {object_name}".strip(),
+               disable=not progress)
     feasible = [k for k in shots if k <= min_count]
     for seed in seed_list:
         # cmtouch.data.splits draws the nested, class-balanced subsets from the train rows only.
@@ -284,30 +326,28 @@ def run_task(
         for k in shots:
             if k > min_count:
                 note = f"n/a: fewer than {k} train episodes per class (min {min_count})"
-                for name in ms:
-                    records.append(dict(base, method=name, shot=k, seed=seed, accuracy=np.nan, n_train=0,
-                                        n_test=test_rows.size, steps=0, note=note))
-                if bar is not None:
-                    bar.update(len(ms))
+                records += [dict(base, method=name, shot=k, seed=seed, accuracy=np.nan, n_train=0, steps=0, note=note)
+                            for name in ms]
+                bar.update(len(ms))
                 continue
-            train_rows = subsets[k]
-            y_train = np.array([dense[int(c)] for c in labels[train_rows]], dtype=np.int64)
             init_seed = derive_seed(root_seed, "init", target, object_name, seed, k)
             for name, method in ms.items():
-                acc, preds, steps, n_train = _run_one(name, method, pool, train_rows, test_rows, y_train, y_test,
-                                                      classes.size, config, init_seed)
-                records.append(dict(base, method=name, shot=k, seed=seed, accuracy=acc, n_train=n_train,
-                                    n_test=test_rows.size, steps=steps, note=""))
+                acc, preds, steps, n_train = _run_one(name, method, pool, task, subsets[k], config, init_seed)
+                records.append(dict(base, method=name, shot=k, seed=seed, accuracy=acc, n_train=n_train, steps=steps,
+                                    note=""))
                 if confusions is not None:
-                    cm = np.zeros((classes.size, classes.size), dtype=np.int64)
-                    np.add.at(cm, (y_test, preds), 1)
-                    key = (name, object_name, k)
-                    confusions[key] = confusions.get(key, 0) + cm
-                if bar is not None:
-                    bar.update(1)
-    if bar is not None:
-        bar.close()
+                    _add_confusion(confusions, (name, object_name, k), task.y_test, preds, task.classes.size)
+                bar.update(1)
+    bar.close()
     return pd.DataFrame.from_records(records, columns=list(RESULT_COLUMNS))
+
+
+def _add_confusion(confusions: dict[tuple[str, str, int], np.ndarray], key: tuple[str, str, int],
+                   y_true: np.ndarray, y_pred: np.ndarray, n_classes: int) -> None:
+    """Adds the confusion matrix of one (method, object, shot) cell (rows true, columns predicted)."""
+    cm = np.zeros((n_classes, n_classes), dtype=np.int64)
+    np.add.at(cm, (y_true, y_pred), 1)
+    confusions[key] = confusions.get(key, 0) + cm
 
 
 def _class_rows(pool: EpisodePool, classes: Iterable[int]) -> np.ndarray:
