@@ -12,9 +12,9 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from cmtouch.evaluate.informativeness import plot_curves  # noqa: E402
 from cmtouch.files import save_figure  # noqa: E402
 
 #: (CSV under the runs folder, label, style) — every curve is a 48 × 110 run.
@@ -28,23 +28,17 @@ PAPER = {1: 0.181, 100: 0.886}  # the paper's props few-shot table (its pretrain
 
 
 def main(runs: str) -> None:
-    fig, ax = plt.subplots(figsize=(5.0, 3.4))
+    curves = []
     for name, label, style in CURVES:
         path = Path(runs) / name
         if not path.exists():
             print(f"skipping {path} (not measured here)")
             continue
-        mean = pd.read_csv(path).groupby("shots")["accuracy"].mean()
-        ax.plot(mean.index, 100 * mean.values, style, label=label, ms=4)
-    ax.plot(list(PAPER), [100 * v for v in PAPER.values()], "k*", ms=9, label="paper (props few-shot)")
-    ax.axhline(100 / 48, color="grey", ls=":", lw=1, label="chance (48 classes)")
-    ax.axhspan(80, 100, color="tab:green", alpha=0.07)
-    ax.set_xscale("log")
-    ax.set_xlabel("training episodes per class")
-    ax.set_ylabel("test accuracy (%)")
-    ax.set_ylim(0, 100)
-    ax.set_title("48 props: touch-only classifier by episodes per class", fontsize=9)
-    ax.legend(fontsize=7, loc="upper left")
+        curves.append((label, pd.read_csv(path), style))
+    fig = plot_curves(curves, 1 / 48, chance_label="chance (48 classes)", percent=True,
+                      reference=("paper (props few-shot)", PAPER), goal=(0.80, 1.0),
+                      title="48 props: touch-only classifier by episodes per class", figsize=(5.0, 3.4),
+                      marker_size=4, legend={"fontsize": 7, "loc": "upper left"})
     fig.tight_layout()
     save_figure(fig, Path(__file__).with_name("informativeness_props48"))
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dm_env
 import numpy as np
-import pandas as pd
 import pytest
 import torch
 
@@ -163,31 +162,3 @@ def test_generate_episodes_cache_extends(tmp_path):
     assert np.array_equal(b["inputs"], c["inputs"])
     with pytest.raises(ValueError, match="per_class"):
         inf.generate_episodes(cfg, [0], 0)
-
-
-def test_informativeness_curve_on_separable_data():
-    rng = np.random.default_rng(0)
-    labels = np.repeat([3, 7], 12)
-    x = rng.normal(size=(24, 6, 63)).astype(np.float32)
-    x[labels == 7] += 2.0  # class 7 is shifted in every input
-    data = {"inputs": x, "labels": labels, "index": np.tile(np.arange(12), 2)}
-    df = inf.informativeness_curve(data, shots=(1, 2), n_test=4, classifier="raw", raw_steps=200)
-    assert list(df["shots"]) == [1, 2] and (df["n_classes"] == 2).all()
-    assert df["accuracy"].iloc[-1] == 1.0
-    with pytest.raises(ValueError, match="shots"):
-        inf.informativeness_curve(data, shots=(20,), n_test=4, classifier="raw")
-    with pytest.raises(ValueError, match="classifier"):
-        inf.informativeness_curve(data, classifier="svm")
-
-
-@pytest.mark.slow  # collects and trains the informativeness probes (~7 s)
-def test_informativeness_cli_writes_curve_csv_and_plot(tmp_path, capsys):
-    args = ["--classes", "0,1", "--per-class", "3", "--test", "1", "--shots", "1,2", "--classifier", "raw",
-            "--policy", "scripted", "--episode-steps", "6", "--out", str(tmp_path)]
-    assert inf.main(args) == 0
-    df = pd.read_csv(tmp_path / "informativeness_props_raw.csv")
-    assert list(df["shots"]) == [1, 2] and (df["n_classes"] == 2).all()
-    assert df["accuracy"].between(0, 1).all() and "frac_ge1" in df
-    assert (tmp_path / "informativeness_props_raw.png").stat().st_size > 0
-    with pytest.raises(SystemExit):
-        inf.main([a if a != "1,2" else "5" for a in args])  # 5 shots + 1 test need 6 episodes a class

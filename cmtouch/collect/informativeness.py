@@ -1,22 +1,20 @@
-"""How good an exploration policy is, and how much its data says about the object.
+"""How well an exploration policy touches, and the in-process episodes of the informativeness study.
 
-Two measurements, both on episodes generated in-process (no rendering: the
-blind agent and the touch classifier need touch + proprioception only):
+Episodes are generated in-process (no rendering: the blind agent and the
+touch classifier need touch + proprioception only):
 
-1. :func:`compare_policies` — contact statistics per policy: the fraction of
-   steps with ≥ 1 and ≥ 3 fingertips on the object, each fingertip's contact
-   rate, and **surface coverage**: the fraction of object-surface sample
-   points (:data:`COVERAGE_POINTS` drawn uniformly by area on the object's
-   rest surface, in its own frame) that lie within :data:`COVERAGE_RADIUS`
-   (3 mm) of at least one fingertip–object contact point of the episode
-   (contact points are MuJoCo's contact positions between a fingertip's
-   collision capsule and the object, mapped into the object's frame).
-2. :func:`informativeness_curve` — test accuracy of a supervised touch-only
-   classifier by training episodes per class: the paper's touch encoder
-   (MLP [256, 256, 256, 128] → LSTM 128 with skip) + MLP [256, 256, c],
-   trained from scratch on the labels (``classifier="encoder"``), or the
-   cheap raw-feature proxy (mean, max and last step of the 63 inputs + the
-   same MLP, ``classifier="raw"``) used for quick sweeps.
+* :func:`compare_policies` — contact statistics per policy: the fraction of
+  steps with ≥ 1 and ≥ 3 fingertips on the object, each fingertip's contact
+  rate, and **surface coverage**: the fraction of object-surface sample
+  points (:data:`COVERAGE_POINTS` drawn uniformly by area on the object's
+  rest surface, in its own frame) that lie within :data:`COVERAGE_RADIUS`
+  (3 mm) of at least one fingertip–object contact point of the episode
+  (contact points are MuJoCo's contact positions between a fingertip's
+  collision capsule and the object, mapped into the object's frame).
+* :func:`generate_episodes` — a policy's episodes per class (cached), the
+  input of :func:`cmtouch.evaluate.informativeness.informativeness_curve`
+  (how much the data says about the object; its command line is
+  ``python -m cmtouch.evaluate.informativeness``).
 
 Episodes are a pure function of (generation config, class, index): the
 environment seed and the policy seed come from
@@ -358,177 +356,3 @@ def compare_policies(
     bar.close()
     env.close()
     return pd.DataFrame(rows).set_index("policy")
-
-
-# ---------------------------------------------------------------------------
-# Informativeness
-# ---------------------------------------------------------------------------
-
-def raw_features(inputs: np.ndarray) -> np.ndarray:
-    """The evaluation's raw baseline (mean and max over time) plus the last step.
-
-    Args:
-      inputs: [N, T, D].
-
-    Returns:
-      float32 [N, 3 D]: mean, max, last.
-    """
-    from cmtouch.evaluate.features import raw_features as baseline
-
-    x = np.asarray(inputs, np.float32)
-    return np.concatenate([baseline(x), x[:, -1]], axis=1)
-
-
-def split_train_test(labels: np.ndarray, index: np.ndarray, n_test: int) -> tuple[np.ndarray, np.ndarray]:
-    """Test = the first ``n_test`` episode indices of every class; train = the rest."""
-    test = index < n_test
-    return np.flatnonzero(~test), np.flatnonzero(test)
-
-
-def informativeness_curve(
-    data: Mapping[str, np.ndarray],
-    shots: Sequence[int] = (1, 10, 100),
-    n_test: int = 10,
-    classifier: str = "encoder",
-    seeds: Sequence[int] = (0,),
-    encoder_steps: int = 600,
-    lr: float = 1e-3,
-    time_stride: int = 1,
-    raw_steps: int = 2000,
-) -> pd.DataFrame:
-    """Test accuracy of a supervised touch-only classifier by episodes per class.
-
-    Args:
-      data: :func:`generate_episodes` output.
-      shots: training episodes per class (the first k train episodes of each class).
-      n_test: test episodes per class (indices 0..n_test-1, never trained on).
-      classifier: ``"encoder"`` (touch encoder + MLP from scratch) or ``"raw"``.
-      seeds: classifier seeds (init and minibatch order).
-      encoder_steps: optimisation steps of the encoder classifier.
-      lr: Adam learning rate.
-      time_stride: keep every ``time_stride``-th step (encoder only; 1 = all).
-      raw_steps: optimisation steps of the raw-feature MLP.
-
-    Returns:
-      Rows of (shots, seed, accuracy, n_train, n_test, n_classes, chance).
-    """
-    import torch
-
-    from cmtouch.evaluate.fewshot import FewShotConfig, fewshot_encoder, fewshot_frozen
-    from cmtouch.models.touch import Normalizer, TouchEncoder
-
-    if classifier not in ("encoder", "raw"):
-        raise ValueError(f"unknown classifier {classifier!r}; valid: encoder, raw")
-    labels, index = np.asarray(data["labels"]), np.asarray(data["index"])
-    classes = np.unique(labels)
-    remap = {c: i for i, c in enumerate(classes)}
-    y_all = np.array([remap[c] for c in labels])
-    train_idx, test_idx = split_train_test(labels, index, n_test)
-    x = np.asarray(data["inputs"], np.float32)[:, ::time_stride]
-    rows = []
-    for k in shots:
-        tr = train_idx[index[train_idx] < n_test + k]
-        per = np.bincount(y_all[tr], minlength=len(classes))
-        if per.min() < k:
-            raise ValueError(f"{k} shots need {n_test + k} episodes per class; the smallest class has "
-                             f"{per.min() + n_test}")
-        for s in seeds:
-            if classifier == "raw":
-                cfg = FewShotConfig(lr=lr, steps=raw_steps, val_fraction=0.0, batch_size=256, num_threads=1)
-                res = fewshot_frozen(raw_features(x[tr]), y_all[tr], raw_features(x[test_idx]), y_all[test_idx],
-                                     len(classes), config=cfg, seed=s)
-            else:
-                norm = Normalizer.from_arrays(x[tr])
-                with torch.no_grad():
-                    xtr = norm(torch.from_numpy(x[tr])).numpy()
-                    xte = norm(torch.from_numpy(x[test_idx])).numpy()
-                cfg = FewShotConfig(lr=lr, encoder_steps=encoder_steps, encoder_batch_size=32, val_fraction=0.0,
-                                    num_threads=1)  # one thread: no oversubscription stalls
-                res = fewshot_encoder(TouchEncoder, xtr, y_all[tr], xte, y_all[test_idx], len(classes),
-                                      config=cfg, seed=s)
-            rows.append({"shots": k, "seed": s, "accuracy": res.accuracy, "n_train": len(tr),
-                         "n_test": len(test_idx), "n_classes": len(classes), "chance": 1 / len(classes),
-                         "classifier": classifier})
-    return pd.DataFrame(rows)
-
-
-# ---------------------------------------------------------------------------
-# Command line
-# ---------------------------------------------------------------------------
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m cmtouch.collect.informativeness``: generate episodes, write the curve.
-
-    Writes ``informativeness_<classifier>.csv`` (one row per shot and seed) and
-    a ``.png``/``.pdf`` plot of accuracy by episodes per class into ``--out``;
-    episodes are cached (and extended) under ``--out/cache``.
-    """
-    import argparse
-    import time
-
-    p = argparse.ArgumentParser(prog="python -m cmtouch.collect.informativeness", description=main.__doc__)
-    p.add_argument("--dataset", default="props", choices=("props", "ycb"))
-    p.add_argument("--classes", default="all", help="comma-separated class ids, or 'all'")
-    p.add_argument("--per-class", type=int, required=True, help="episodes per class (test + train)")
-    p.add_argument("--test", type=int, default=10, help="test episodes per class (indices 0..test-1)")
-    p.add_argument("--shots", default="1,10,100", help="training episodes per class, comma-separated")
-    p.add_argument("--classifier", default="encoder", choices=("encoder", "raw"))
-    p.add_argument("--encoder-steps", type=int, default=600)
-    p.add_argument("--time-stride", type=int, default=1, help="encoder classifier: keep every k-th step (1 = all)")
-    p.add_argument("--seeds", type=int, default=1)
-    p.add_argument("--policy", default="mpo")
-    p.add_argument("--policy-kwargs", default="{}", help="JSON of the policy's keyword arguments")
-    p.add_argument("--env-kwargs", default="{}", help="JSON of extra EnvConfig fields, e.g. '{\"position_jitter\": 0.004}'")
-    p.add_argument("--episode-steps", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--out", required=True)
-    a = p.parse_args(argv)
-    from cmtouch.data.objects import object_set
-
-    classes = list(object_set(a.dataset, "all")) if a.classes == "all" else [int(c) for c in a.classes.split(",")]
-    shots = [int(s) for s in a.shots.split(",")]
-    if max(shots) + a.test > a.per_class:
-        p.error(f"--shots up to {max(shots)} need --per-class >= {max(shots) + a.test}")
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg = GenerationConfig(policy=a.policy, policy_kwargs=a.policy_kwargs, env_kwargs=a.env_kwargs,
-                           dataset=a.dataset, episode_steps=a.episode_steps, seed=a.seed)
-    t0 = time.time()
-    data = generate_episodes(cfg, classes, a.per_class, workers=a.workers, cache_dir=out / "cache")
-    t1 = time.time()
-    curve = informativeness_curve(data, shots=shots, n_test=a.test, classifier=a.classifier,
-                                  seeds=range(a.seeds), encoder_steps=a.encoder_steps,
-                                  time_stride=a.time_stride)
-    t2 = time.time()
-    k = data["contacts"].sum(-1)
-    curve["frac_ge1"], curve["frac_ge3"] = float(np.mean(k >= 1)), float(np.mean(k >= 3))
-    curve["generate_s"], curve["classify_s"] = round(t1 - t0, 1), round(t2 - t1, 1)
-    curve["config"] = cfg.tag()
-    from cmtouch.files import save_figure
-
-    stem = out / f"informativeness_{a.dataset}_{a.classifier}"
-    atomic_write_text(stem.with_suffix(".csv"), curve.to_csv(index=False))
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(4.2, 3.0))
-    mean = curve.groupby("shots")["accuracy"].mean()
-    ax.plot(mean.index, mean.values, "o-", label=f"{a.classifier} classifier")
-    ax.axhline(1 / len(classes), color="grey", ls=":", label="chance")
-    ax.set_xscale("log")
-    ax.set_xlabel("training episodes per class")
-    ax.set_ylabel("test accuracy")
-    ax.set_title(f"{a.dataset}: {len(classes)} classes, {a.policy} policy", fontsize=9)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    save_figure(fig, stem)
-    print(curve.groupby("shots")["accuracy"].agg(["mean", "std", "count"]).to_string())
-    print(f"generation {t1 - t0:.0f} s, classifier {t2 - t1:.0f} s → {stem}.csv")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
