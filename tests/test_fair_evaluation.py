@@ -15,10 +15,10 @@ from test_report import make_results
 from cmtouch.data.synthetic import synthetic_paired_episodes
 from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate import feature_choice
-from cmtouch.evaluate.compute_curve import log_spaced_steps
 from cmtouch.evaluate.features import pool, raw_features
-from cmtouch.evaluate.run import find_checkpoint, run_dir
+from cmtouch.evaluate.run import find_checkpoint
 from cmtouch.evaluate.stats import paired_bootstrap, with_run_ids
+from cmtouch.pretrain_plan import log_spaced_steps, run_dir
 from cmtouch.report import tables
 from cmtouch.train import PretrainConfig, list_checkpoints, pretrain
 

@@ -23,17 +23,9 @@ import pandas as pd
 from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate.features import cached_features
 from cmtouch.evaluate.fewshot import FewShotConfig
-from cmtouch.evaluate.run import load_frozen_encoder, load_pool, run_dir
+from cmtouch.evaluate.run import load_frozen_encoder, load_pool
 from cmtouch.files import atomic_write_text
-
-
-def log_spaced_steps(total: int, n: int = 5) -> tuple[int, ...]:
-    """0 plus ``n - 1`` roughly log-spaced steps ending at ``total`` (e.g. 2000, 5 → 0, 60, 250, 1000, 2000)."""
-    if total < 1 or n < 2:
-        raise ValueError(f"need total >= 1 and n >= 2, got {total}, {n}")
-    inner = np.geomspace(max(1.0, total / 2 ** (2 * (n - 2))), total, n - 1)
-    steps = sorted({0, *(int(round(s)) for s in inner), int(total)})
-    return tuple(steps)
+from cmtouch.pretrain_plan import run_dir
 
 
 def curve_results(

@@ -37,6 +37,7 @@ from cmtouch.data.objects import OBJECT_SETS
 from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate.features import cached_features, raw_features, stack_touch_inputs
 from cmtouch.evaluate.fewshot import FewShotConfig, random_encoder_features
+from cmtouch.pretrain_plan import run_dir
 
 if TYPE_CHECKING:
     from cmtouch.models.touch import Normalizer
@@ -59,15 +60,6 @@ def canonical_method(name: str) -> str:
         return canonical_name(name)
     except UnknownObjectiveError as e:
         raise ValueError(f"{e}; baselines: {', '.join(BASELINES)}; or 'all'") from None
-
-
-def run_dir(root: str | Path, objective: str, dataset: str, subset: str, pretrain_seed: int = 0) -> Path:
-    """The pretraining directory of (objective, dataset, subset, seed) — the one place that knows the layout.
-
-    Seed 0 is ``<objective>/<dataset>-<subset>``; other pretraining seeds add ``-seed<N>``.
-    """
-    name = f"{dataset}-{subset}" + (f"-seed{pretrain_seed}" if pretrain_seed else "")
-    return Path(root) / objective / name
 
 
 def find_checkpoint(root: str | Path, objective: str, dataset: str, subset: str, step: int | None = None,

@@ -1,0 +1,112 @@
+"""The pretraining runs of one objective: which runs, where each lives, how long, which checkpoints it keeps.
+
+Notebook 02 (papermill runs it once per objective) pretrains the touch encoder
+on the training split of every dataset × object set — {props, ycb} × {all,
+set1, set2} — the ``all`` runs with every pretraining seed, the set runs with
+the first (:func:`plan_runs`), each in :func:`run_dir` (the one place that knows
+the layout; evaluation finds its checkpoints there). The ``all`` runs also keep
+log-spaced checkpoints (:func:`log_spaced_steps`) for the compute curve.
+:func:`pretrain_runs` runs (or resumes) them all with one recipe.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from cmtouch.train import PretrainConfig
+
+#: One pretraining run: (dataset, object set, pretraining seed).
+Run = tuple[str, str, int]
+
+
+def run_dir(root: str | Path, objective: str, dataset: str, subset: str, pretrain_seed: int = 0) -> Path:
+    """The pretraining directory of (objective, dataset, subset, seed) — the one place that knows the layout.
+
+    Seed 0 is ``<objective>/<dataset>-<subset>``; other pretraining seeds add ``-seed<N>``.
+    """
+    name = f"{dataset}-{subset}" + (f"-seed{pretrain_seed}" if pretrain_seed else "")
+    return Path(root) / objective / name
+
+
+def log_spaced_steps(total: int, n: int = 5) -> tuple[int, ...]:
+    """0 plus ``n - 1`` roughly log-spaced steps ending at ``total`` (e.g. 2000, 5 → 0, 60, 250, 1000, 2000)."""
+    if total < 1 or n < 2:
+        raise ValueError(f"need total >= 1 and n >= 2, got {total}, {n}")
+    inner = np.geomspace(max(1.0, total / 2 ** (2 * (n - 2))), total, n - 1)
+    steps = sorted({0, *(int(round(s)) for s in inner), int(total)})
+    return tuple(steps)
+
+
+def plan_runs(datasets: Sequence[str], object_sets: Sequence[str], seeds: Sequence[int]) -> list[Run]:
+    """The runs of one objective, dataset by dataset: ``all`` with every seed, the other sets with the first."""
+    return [(ds, s, p) for ds in datasets for s in object_sets for p in (seeds if s == "all" else seeds[:1])]
+
+
+def run_steps(dataset: str, object_set: str, steps: int, dataset_steps: Mapping[str, int] | None = None,
+              set_steps: int | None = None) -> int:
+    """A run's optimizer steps: ``dataset_steps[dataset]`` (else ``steps``) for ``all``; ``set_steps`` (else that) for a set."""
+    all_steps = (dataset_steps or {}).get(dataset, steps)
+    return all_steps if object_set == "all" else (set_steps or all_steps)
+
+
+def pretrain_runs(
+    recipe: PretrainConfig,
+    root: Path,
+    runs: Sequence[Run],
+    *,
+    dataset_steps: Mapping[str, int] | None = None,
+    set_steps: int | None = None,
+    curve_points: int = 0,
+    synthetic_episodes: int = 0,
+) -> dict[Run, Path]:
+    """Runs (or resumes) every run with one recipe; returns each run's final checkpoint.
+
+    A finished run returns at once; a run directory left by other parameters
+    is moved aside to ``<dir>.replaced-N``, not deleted. A dataset's training
+    episodes are read once for all its runs, and only when one still trains.
+
+    Args:
+      recipe: a ``cmtouch.train.PretrainConfig`` with the objective and the
+        training recipe (batch, sequence, vision steps, learning rate, device,
+        ...); its ``steps`` are the ``all`` runs'. Each run sets its own
+        ``out_dir``, ``steps``, ``seed``, ``keep_steps``, ``data_dir`` and ``classes``.
+      root: the preset's artifacts: reads ``root/data/<dataset>``, writes
+        ``root/pretrain/<objective>/...`` (:func:`run_dir`).
+      runs: :func:`plan_runs` output.
+      dataset_steps, set_steps: per-dataset steps of the ``all`` runs and the
+        steps of the set runs (:func:`run_steps`).
+      curve_points: checkpoints the ``all`` runs keep for the compute curve (0: none).
+      synthetic_episodes: > 0 trains on that many synthetic paired episodes instead (no dataset read).
+
+    Returns:
+      Run → the path of its checkpoint at its final step.
+    """
+    from cmtouch.data import objects
+    from cmtouch.train import checkpoint_path, load_train_episodes, pretrain
+
+    checkpoints: dict[Run, Path] = {}
+    for dataset in dict.fromkeys(ds for ds, _, _ in runs):
+        loaded = None  # the dataset's train episodes, read once for all its runs (and only if needed)
+        for run in [r for r in runs if r[0] == dataset]:
+            _, object_set, seed = run
+            n_steps = run_steps(dataset, object_set, recipe.steps, dataset_steps, set_steps)
+            out = run_dir(root / "pretrain", recipe.objective, dataset, object_set, seed)
+            data_dir = None if synthetic_episodes else str(root / "data" / dataset)
+            config = dataclasses.replace(
+                recipe, out_dir=str(out), steps=n_steps, seed=seed,
+                keep_steps=log_spaced_steps(n_steps, curve_points) if object_set == "all" and curve_points else (),
+                data_dir=data_dir, classes=None if synthetic_episodes else tuple(objects.object_set(dataset, object_set)))
+            if data_dir is None:
+                from cmtouch.data.synthetic import synthetic_paired_episodes
+
+                loaded = synthetic_paired_episodes(synthetic_episodes, recipe.seq_len, seed, image_size=recipe.image_size)
+            elif loaded is None and not checkpoint_path(out, n_steps).is_file():
+                loaded = load_train_episodes(data_dir, None, config.test_per_class, config.split_seed)
+            checkpoints[run] = pretrain(config, loaded, on_config_change="replace")
+    return checkpoints
