@@ -15,6 +15,7 @@ from cmtouch.sim.env import (
     SimulationUnstableError,
     TouchEnv,
     random_velocity_policy,
+    rollout,
     run_episode,
 )
 from cmtouch.sim.scene import build_scene
@@ -62,6 +63,20 @@ def test_same_seed_same_episode():
     first = (env.episode.object_id, env.episode.position.copy())
     env.reset_to(43)
     assert first[0] != env.episode.object_id or not np.allclose(first[1], env.episode.position)
+
+
+def test_rollout_yields_each_step_with_the_action_as_applied():
+    env = TouchEnv(EnvConfig(objects=(22,), episode_steps=6, render=False, max_velocity=1.0), seed=0)
+    transitions = list(rollout(env, lambda ts: np.full(20, 3.0), seed=5))
+    assert len(transitions) == 6
+    assert transitions[0][0].first() and transitions[-1][2].last()
+    for (_, _, next_ts), (ts, _, _) in zip(transitions, transitions[1:]):
+        assert ts is next_ts  # o_{t+1} is the observation the next action is chosen from
+    assert all(np.array_equal(action, np.full(20, 1.0)) and action.dtype == np.float64 for _, action, _ in transitions)
+    steps = run_episode(env, lambda ts: np.full(20, 3.0), seed=5)
+    assert len(steps) == 7
+    for key in steps[-1].observation:
+        np.testing.assert_array_equal(steps[-1].observation[key], transitions[-1][2].observation[key])
 
 
 def test_reward_counts_fingertips_in_contact():

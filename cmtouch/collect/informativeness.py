@@ -36,7 +36,7 @@ import pandas as pd
 from cmtouch.collect.policies import Policy, make_policy
 from cmtouch.files import atomic_write_npz, atomic_write_text
 from cmtouch.models.touch import TOUCH_KEYS, touch_input
-from cmtouch.sim.env import EnvConfig, TouchEnv
+from cmtouch.sim.env import EnvConfig, TouchEnv, rollout
 from cmtouch.sim.hand import FINGERS, distal_geom
 
 COVERAGE_RADIUS = 0.003
@@ -157,16 +157,13 @@ def run_policy_episode(env: TouchEnv, policy: Policy, class_id: int, index: int,
       ``points`` [k, 3] when asked.
     """
     env_seed, pol_seed = episode_seeds(seed, class_id, index)
-    ts = env.reset_to(env_seed, class_id)
     policy.reset(pol_seed)
     seen: dict[str, list[np.ndarray]] = {k: [] for k in TOUCH_KEYS}
     contacts, points = [], []
-    while not ts.last():
-        o = ts.observation
+    for ts, _, next_ts in rollout(env, policy, env_seed, class_id):
         for k in TOUCH_KEYS:
-            seen[k].append(o[k])
-        ts = env.step(policy(ts))
-        contacts.append(ts.observation["contacts"])
+            seen[k].append(ts.observation[k])
+        contacts.append(next_ts.observation["contacts"])
         if contact_points:
             points.append(fingertip_contact_points(env))
     inputs = touch_input({k: np.stack(v) for k, v in seen.items()})

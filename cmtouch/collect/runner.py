@@ -219,23 +219,21 @@ class EpisodeWorker:
         )
 
     def _run(self, class_id: int, pose: int, index: int, env_seed: int, policy_seed: int) -> dict[str, Any]:
+        from cmtouch.sim.env import rollout
+
         c = self.config
         env = self._env(class_id)
-        mv = env.config.max_velocity
-        ts = env.reset_to(env_seed, class_id, pose if c.dataset == "ycb" else None)
         self.policy.reset(policy_seed)
         obs_keys = (schema.JOINTS_POS, schema.JOINTS_VEL, schema.SPATIAL_TOUCH, "spatial_touch_grid", "contacts")
         rec: dict[str, list[np.ndarray]] = {k: [] for k in obs_keys + (schema.ACTIONS, schema.CAMERA)}
-        for _ in range(c.episode_steps):
+        # The environment's episode length is c.episode_steps (make_env_config), and instabilities raise.
+        for ts, action, _ in rollout(env, self.policy, env_seed, class_id, pose if c.dataset == "ycb" else None):
             obs = ts.observation
             for key in obs_keys:
                 rec[key].append(obs[key])
             if c.render:
                 rec[schema.CAMERA].append(obs[schema.CAMERA])
-            # Recorded as applied: the environment clips to its bound too.
-            action = np.clip(np.asarray(self.policy(ts), dtype=np.float64), -mv, mv)
-            rec[schema.ACTIONS].append(action.astype(np.float32))
-            ts = env.step(action)
+            rec[schema.ACTIONS].append(action.astype(np.float32))  # as applied (clipped)
         first = env.episode
         if first.object_id != class_id or (c.dataset == "ycb" and first.pose_id != pose):
             raise CollectError(f"environment placed object {first.object_id} pose {first.pose_id}, "

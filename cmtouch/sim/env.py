@@ -22,7 +22,7 @@ contact with the object.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import dm_env
@@ -403,14 +403,43 @@ class TouchEnv(dm_env.Environment):
         return obs
 
 
-def run_episode(env: TouchEnv, policy, seed: int, object_id=None, pose_id=None) -> list[dm_env.TimeStep]:
-    """Runs one episode with ``policy(timestep) -> action``; returns all timesteps."""
-    ts = env.reset_to(seed, object_id, pose_id)
-    steps = [ts]
-    while not ts.last():
-        ts = env.step(policy(ts))
-        steps.append(ts)
-    return steps
+def rollout(env: TouchEnv, policy: Callable[[dm_env.TimeStep], np.ndarray], seed: int,
+            object_id: int | str | None = None,
+            pose_id: int | None = None) -> Iterator[tuple[dm_env.TimeStep, np.ndarray, dm_env.TimeStep]]:
+    """Runs one episode, yielding each control step as it is taken.
+
+    The one rollout loop of the package: the collector, the policy
+    comparison and :func:`run_episode` all step episodes through it. A
+    policy with per-episode state is reset by the caller first.
+
+    Args:
+      env: the environment.
+      policy: ``policy(timestep) -> action``.
+      seed: the episode's seed (see :meth:`TouchEnv.reset_to`).
+      object_id: the object; drawn if None.
+      pose_id: the YCB pose; drawn if None.
+
+    Yields:
+      ``(timestep, action, next_timestep)`` for t = 0 … T−1: the timestep
+      whose observation o_t the action was chosen from, the action a_t as
+      the environment applies it (float64, clipped to ±``max_velocity``), and
+      the timestep it led to. Between two items the environment holds the
+      state after a_t (``env.physics`` may be read).
+    """
+    timestep = env.reset_to(seed, object_id, pose_id)
+    bound = env.config.max_velocity
+    while not timestep.last():
+        action = np.clip(np.asarray(policy(timestep), dtype=np.float64), -bound, bound)
+        next_timestep = env.step(action)
+        yield timestep, action, next_timestep
+        timestep = next_timestep
+
+
+def run_episode(env: TouchEnv, policy: Callable[[dm_env.TimeStep], np.ndarray], seed: int,
+                object_id: int | str | None = None, pose_id: int | None = None) -> list[dm_env.TimeStep]:
+    """Runs one episode (:func:`rollout`); returns all T + 1 timesteps, FIRST to LAST."""
+    transitions = list(rollout(env, policy, seed, object_id, pose_id))  # ≥ 1: episode_steps ≥ 1
+    return [transitions[0][0]] + [next_timestep for _, _, next_timestep in transitions]
 
 
 def random_velocity_policy(rng: np.random.Generator, scale: float) -> Callable[[dm_env.TimeStep], np.ndarray]:
@@ -428,6 +457,7 @@ __all__: Sequence[str] = [
     "ExplorationTask",
     "TouchEnv",
     "SimulationUnstableError",
+    "rollout",
     "run_episode",
     "random_velocity_policy",
 ]
