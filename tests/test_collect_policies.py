@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from cmtouch.collect import informativeness as inf
+from cmtouch.collect import exploration
 from cmtouch.collect.policies import (
     BLIND_KEYS,
     FlexExtendCyclePolicy,
@@ -113,7 +113,7 @@ def env():
 
 def test_same_seed_same_actions_and_episode(env):
     def rollout(seed):
-        out = inf.run_policy_episode(env, ScriptedGraspPolicy(), 0, 3, seed)
+        out = exploration.run_policy_episode(env, ScriptedGraspPolicy(), 0, 3, seed)
         return out["inputs"], out["contacts"]
 
     a, ca = rollout(1)
@@ -127,12 +127,12 @@ def test_scripted_touches_more_than_random(env):
     counts = {}
     for name, factory in (("random", RandomPolicy), ("scripted", ScriptedGraspPolicy)):
         policy = factory()
-        counts[name] = sum(int(inf.run_policy_episode(env, policy, c, 0, 0)["contacts"].sum()) for c in (0, 22))
+        counts[name] = sum(int(exploration.run_policy_episode(env, policy, c, 0, 0)["contacts"].sum()) for c in (0, 22))
     assert counts["scripted"] > 3 * max(1, counts["random"])
 
 
 def test_compare_policies_table(env):
-    df = inf.compare_policies({"random": RandomPolicy, "scripted": ScriptedGraspPolicy}, objects=(22,),
+    df = exploration.compare_policies({"random": RandomPolicy, "scripted": ScriptedGraspPolicy}, objects=(22,),
                               episodes_per_object=1, episode_steps=40, progress=False)
     assert list(df.index) == ["random", "scripted"]
     assert {"frac_ge1", "frac_ge3", "rate_th", "coverage"} <= set(df.columns)
@@ -143,22 +143,22 @@ def test_compare_policies_table(env):
 
 def test_coverage_definition():
     pts = np.array([[0.0, 0, 0], [0.01, 0, 0], [0.02, 0, 0], [0.03, 0, 0]])
-    assert inf.coverage(pts, np.zeros((0, 3))) == 0.0
-    assert inf.coverage(pts, np.array([[0.0, 0, 0.002]])) == 0.25
-    assert inf.coverage(pts, np.array([[0.0, 0, 0.004]])) == 0.0  # beyond 3 mm
-    cube = inf.surface_points("props", 0, n=500)  # 3 cm cube, bottom centre at 0
+    assert exploration.coverage(pts, np.zeros((0, 3))) == 0.0
+    assert exploration.coverage(pts, np.array([[0.0, 0, 0.002]])) == 0.25
+    assert exploration.coverage(pts, np.array([[0.0, 0, 0.004]])) == 0.0  # beyond 3 mm
+    cube = exploration.surface_points("props", 0, n=500)  # 3 cm cube, bottom centre at 0
     assert cube.shape == (500, 3)
     assert np.allclose(cube.min(0), [-0.015, -0.015, 0.0], atol=1e-3)
     assert np.allclose(cube.max(0), [0.015, 0.015, 0.03], atol=1e-3)
 
 
 def test_generate_episodes_cache_extends(tmp_path):
-    cfg = inf.GenerationConfig(policy="scripted", episode_steps=8)
-    a = inf.generate_episodes(cfg, [0], 2, cache_dir=tmp_path, progress=False)
-    b = inf.generate_episodes(cfg, [0], 3, cache_dir=tmp_path, progress=False)
+    cfg = exploration.GenerationConfig(policy="scripted", episode_steps=8)
+    a = exploration.generate_episodes(cfg, [0], 2, cache_dir=tmp_path, progress=False)
+    b = exploration.generate_episodes(cfg, [0], 3, cache_dir=tmp_path, progress=False)
     assert a["inputs"].shape == (2, 8, 63) and b["inputs"].shape == (3, 8, 63)
     assert np.array_equal(a["inputs"], b["inputs"][:2])
-    c = inf.generate_episodes(cfg, [0], 3, progress=False)  # no cache: same numbers
+    c = exploration.generate_episodes(cfg, [0], 3, progress=False)  # no cache: same numbers
     assert np.array_equal(b["inputs"], c["inputs"])
     with pytest.raises(ValueError, match="per_class"):
-        inf.generate_episodes(cfg, [0], 0)
+        exploration.generate_episodes(cfg, [0], 0)

@@ -7,7 +7,7 @@ from scratch on the labels (``classifier="encoder"``), or the cheap
 raw-feature proxy (mean, max and last step of the 63 inputs + the same MLP,
 ``classifier="raw"``) used for quick sweeps. Its input is a dict of
 ``inputs`` [N, T, 63], ``labels`` and ``index`` (the episode's index within
-its class): :func:`cmtouch.collect.informativeness.generate_episodes` makes
+its class): :func:`cmtouch.collect.exploration.generate_episodes` makes
 one from episodes generated in-process, :func:`informativeness_inputs` from
 stored episodes (a collected dataset). :func:`plot_curves` draws it (notebook
 01, the command line below, ``docs/informativeness_figure.py``).
@@ -226,7 +226,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import argparse
     import time
 
-    from cmtouch.collect.informativeness import GenerationConfig, generate_episodes
+    from cmtouch.collect.exploration import GenerationConfig, generate_episodes
     from cmtouch.data.objects import object_set
     from cmtouch.files import save_figure
 
