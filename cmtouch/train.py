@@ -50,10 +50,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from cmtouch.data.schema import CAMERA, TOUCH_INPUT_KEYS, touch_input
 from cmtouch.files import atomic_write_bytes
 from cmtouch.models.decoder import PAPER_CHANNELS as DECODER_CHANNELS
 from cmtouch.models.runtime import configure_cpu
-from cmtouch.models.touch import PAPER_HIDDEN, TOUCH_KEYS, Normalizer, TouchEncoder, touch_input
+from cmtouch.models.touch import PAPER_HIDDEN, Normalizer, TouchEncoder
 from cmtouch.models.vision import PAPER_CHANNELS as VISION_CHANNELS
 from cmtouch.models.vision import VisionEncoder
 from cmtouch.objectives.base import LatentBatch, Objective
@@ -63,7 +64,6 @@ if TYPE_CHECKING:
     from cmtouch.locks import DirectoryLock
 
 CHECKPOINT_FORMAT = "cmtouch.pretrain/1"
-CAMERA_KEY = "camera"
 # Config fields that may differ between a run and its resumption.
 _RESUMABLE_CHANGES = frozenset({"steps", "ckpt_every", "device", "num_threads", "prefetch", "out_dir", "data_dir",
                                 "keep_checkpoints", "keep_steps"})
@@ -106,7 +106,7 @@ class PretrainConfig:
     head_hidden: int = _f(256, "hidden width of the L3/CMDC heads")
     decoder_channels: tuple[int, ...] = _f(DECODER_CHANNELS, "CM-GEN decoder conv widths")
     image_size: int = _f(64, "camera frame side (64 in the paper; must match the data)")
-    touch_keys: tuple[str, ...] = _f(TOUCH_KEYS, "episode keys concatenated into the touch input")
+    touch_keys: tuple[str, ...] = _f(TOUCH_INPUT_KEYS, "episode keys concatenated into the touch input")
     channels_last: bool = _f(True, "channels_last memory format for the convs (faster, same math)")
     precision: str = _f("fp32", "fp32, bf16 (autocast; faster on CPUs with AMX / on GPUs, not bit-identical), or auto "
                                 "(bf16 where the device runs it natively, else fp32; the choice is recorded in the checkpoint)")
@@ -216,7 +216,7 @@ def load_train_episodes(
     files = resolve_dataset(root, verify=verify, allow_incomplete=allow_incomplete)
     if not files.train_paths:
         raise FileNotFoundError(f"load_train_episodes: no training *.tfrecord* files under {root}")
-    episodes = list(files.iter_episodes("train", keys=(CAMERA_KEY, *TOUCH_KEYS)))
+    episodes = list(files.iter_episodes("train", keys=(CAMERA, *TOUCH_INPUT_KEYS)))
     if test_per_class > 0 and files.manifest is not None:
         if test_per_class != files.test_per_class:
             raise ValueError(f"load_train_episodes: test_per_class={test_per_class} but {files.manifest} holds out "
@@ -301,7 +301,7 @@ class EpisodeBatches:
         vision_steps: int = 0,
         seed: int = 0,
         rank: int = 0,
-        touch_keys: Sequence[str] = TOUCH_KEYS,
+        touch_keys: Sequence[str] = TOUCH_INPUT_KEYS,
     ) -> None:
         if not episodes:
             raise ValueError("EpisodeBatches: no episodes")
@@ -318,9 +318,9 @@ class EpisodeBatches:
                 where = f"episode_index {int(ep['episode_index'])}" if "episode_index" in ep else f"episode {i}"
                 raise ValueError(f"EpisodeBatches: {where} (object {int(np.asarray(ep['object_id']).ravel()[0])}) "
                                  f"has NaN/Inf in its touch input {list(touch_keys)}")
-            if CAMERA_KEY not in ep:
-                raise ValueError(f"EpisodeBatches: episode {i} has no {CAMERA_KEY!r}")
-            cam = np.asarray(ep[CAMERA_KEY])
+            if CAMERA not in ep:
+                raise ValueError(f"EpisodeBatches: episode {i} has no {CAMERA!r}")
+            cam = np.asarray(ep[CAMERA])
             if cam.dtype != np.uint8 or cam.ndim != 4 or cam.shape[-1] != 3 or cam.shape[0] != t.shape[0]:
                 raise ValueError(f"EpisodeBatches: episode {i} camera must be uint8 [T={t.shape[0]}, H, W, 3], got {cam.dtype} {cam.shape}")
             if t.shape[0] < self.seq_len:

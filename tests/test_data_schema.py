@@ -252,7 +252,7 @@ def test_touch_input():
     x = schema.touch_input(ep)
     assert x.shape == (3, schema.touch_input_dim()) == (3, 63)
     assert np.array_equal(x[:, 24:48], ep[schema.JOINTS_VEL])
-    with pytest.raises(SchemaError, match="lacks touch key"):
+    with pytest.raises(SchemaError, match="has no key"):
         schema.touch_input({schema.JOINTS_POS: x})
 
 

@@ -59,13 +59,15 @@ def test_raw_features_are_mean_and_max_over_time():
     np.testing.assert_allclose(r[:, 63:], x.max(axis=1))
 
 
-def test_touch_inputs_concatenates_official_keys():
+def test_stack_touch_inputs_concatenates_official_keys():
     ep = {"shadowhand_motor/joints_pos": np.ones((3, 24)), "shadowhand_motor/joints_vel": np.zeros((3, 24)),
           "shadowhand_motor/spatial_touch": np.full((3, 15), 2.0)}
-    t = F.touch_inputs(ep)
-    assert t.shape == (3, 63) and t.dtype == np.float32 and t[0, 0] == 1 and t[0, -1] == 2
+    t = F.stack_touch_inputs([ep])
+    assert t.shape == (1, 3, 63) and t.dtype == np.float32 and t[0, 0, 0] == 1 and t[0, 0, -1] == 2
     with pytest.raises(ValueError, match="has no key"):
-        F.touch_inputs({k: v for k, v in ep.items() if "vel" not in k})
+        F.stack_touch_inputs([{k: v for k, v in ep.items() if "vel" not in k}])
+    with pytest.raises(ValueError, match="expected 63"):
+        F.stack_touch_inputs([{**ep, "shadowhand_motor/spatial_touch": np.ones((3, 16))}])
 
 
 def test_feature_cache_is_keyed_by_checkpoint_data_and_pooling(tmp_path):

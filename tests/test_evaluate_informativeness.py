@@ -9,9 +9,9 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 
+from cmtouch.data.schema import TOUCH_INPUT_KEYS  # noqa: E402
 from cmtouch.data.tfrecord import iter_episodes, write_episodes  # noqa: E402
 from cmtouch.evaluate import informativeness as ev_inf  # noqa: E402
-from cmtouch.models.touch import TOUCH_KEYS  # noqa: E402
 
 
 def _stored_episodes(labels: list[int], steps: int = 5) -> list[dict]:
@@ -27,12 +27,12 @@ def test_informativeness_inputs_count_each_class_in_reading_order(tmp_path):
     labels = [4, 4, 4, 9, 9, 4]  # a class's episodes need not be contiguous
     episodes = _stored_episodes(labels)
     write_episodes(tmp_path / "a.tfrecord", episodes)
-    data = ev_inf.informativeness_inputs(iter_episodes(str(tmp_path / "a.tfrecord"), keys=TOUCH_KEYS, check_dims=False))
+    data = ev_inf.informativeness_inputs(iter_episodes(str(tmp_path / "a.tfrecord"), keys=TOUCH_INPUT_KEYS, check_dims=False))
     assert data["labels"].tolist() == labels and data["labels"].dtype == np.int64
     assert data["index"].tolist() == [0, 1, 2, 0, 1, 3]
     assert data["inputs"].shape == (6, 5, 63) and data["inputs"].dtype == np.float32
     # The touch encoder's input: joints_pos, joints_vel, spatial_touch concatenated per step, as stored.
-    expected = np.concatenate([episodes[3][k] for k in TOUCH_KEYS], 1)
+    expected = np.concatenate([episodes[3][k] for k in TOUCH_INPUT_KEYS], 1)
     assert np.array_equal(data["inputs"][3], expected)
     only_touch = ev_inf.informativeness_inputs(episodes, keys=["shadowhand_motor/spatial_touch"])
     assert only_touch["inputs"].shape == (6, 5, 15)

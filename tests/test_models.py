@@ -7,9 +7,10 @@ import pytest
 import torch
 from torch.nn import functional as F
 
+from cmtouch.data.schema import TOUCH_INPUT_KEYS, touch_input
 from cmtouch.data.synthetic import synthetic_paired_episodes
 from cmtouch.models.decoder import Decoder
-from cmtouch.models.touch import TOUCH_KEYS, Normalizer, TouchEncoder, touch_input
+from cmtouch.models.touch import Normalizer, TouchEncoder
 from cmtouch.models.vision import ResidualBlock, VisionEncoder
 
 torch.set_num_threads(1)
@@ -84,9 +85,9 @@ def test_touch_input_and_normalizer() -> None:
     ep = synthetic_paired_episodes(1, 12, seed=3, image_size=16)[0]
     t = touch_input(ep)
     assert t.shape == (12, 63) and t.dtype == np.float32
-    np.testing.assert_array_equal(t[:, :24], ep[TOUCH_KEYS[0]])
+    np.testing.assert_array_equal(t[:, :24], ep[TOUCH_INPUT_KEYS[0]])
     with pytest.raises(ValueError, match="joints_vel"):
-        touch_input({k: v for k, v in ep.items() if k != TOUCH_KEYS[1]})
+        touch_input({k: v for k, v in ep.items() if k != TOUCH_INPUT_KEYS[1]})
 
     rng = np.random.default_rng(0)
     a, b = rng.normal(5, 2, (30, 4)), rng.normal(5, 2, (20, 4))

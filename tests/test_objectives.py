@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
+from cmtouch.data.schema import touch_input
 from cmtouch.data.synthetic import synthetic_paired_episodes
-from cmtouch.models.touch import Normalizer, TouchEncoder, touch_input
+from cmtouch.models.touch import Normalizer, TouchEncoder
 from cmtouch.models.vision import VisionEncoder
 from cmtouch.objectives import (
     LEARNING_RATES,

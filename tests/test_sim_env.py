@@ -4,12 +4,8 @@ import dm_env
 import numpy as np
 import pytest
 
+from cmtouch.data import schema
 from cmtouch.sim.env import (
-    KEY_CAMERA,
-    KEY_GRID,
-    KEY_POS,
-    KEY_TOUCH,
-    KEY_VEL,
     EnvConfig,
     HandPhysics,
     SimulationUnstableError,
@@ -36,9 +32,9 @@ def test_specs_shapes_and_dtypes():
         value = np.asarray(ts.observation[key])
         assert value.shape == s.shape, key
         assert value.dtype == s.dtype, key
-    assert ts.observation[KEY_POS].shape == (24,) and ts.observation[KEY_VEL].shape == (24,)
-    assert ts.observation[KEY_TOUCH].shape == (15,) and ts.observation[KEY_GRID].shape == (5, 4, 4, 3)
-    assert ts.observation[KEY_CAMERA].shape == (64, 64, 3) and ts.observation[KEY_CAMERA].dtype == np.uint8
+    assert ts.observation[schema.JOINTS_POS].shape == (24,) and ts.observation[schema.JOINTS_VEL].shape == (24,)
+    assert ts.observation[schema.SPATIAL_TOUCH].shape == (15,) and ts.observation[schema.SPATIAL_TOUCH_GRID].shape == (5, 4, 4, 3)
+    assert ts.observation[schema.CAMERA].shape == (64, 64, 3) and ts.observation[schema.CAMERA].dtype == np.uint8
     assert env.action_spec().shape == (20,)
     steps = [ts]
     while not steps[-1].last():
@@ -117,7 +113,7 @@ def test_velocity_commands_are_tracked_in_free_space():
 
 def test_camera_sees_the_object():
     env = TouchEnv(EnvConfig(objects=(10,), episode_steps=1), seed=0)
-    with_obj = env.reset_to(0).observation[KEY_CAMERA].astype(int)
+    with_obj = env.reset_to(0).observation[schema.CAMERA].astype(int)
     env.physics.reset(np.array([0.0, 0.0, -5.0]), np.array([1.0, 0.0, 0.0, 0.0]))
     without = env.physics.render(64).astype(int)
     assert np.abs(with_obj - without).mean() > 1.0

@@ -12,8 +12,9 @@ import pytest
 import torch
 
 from cmtouch import train
+from cmtouch.data.schema import touch_input
 from cmtouch.data.synthetic import synthetic_paired_episodes
-from cmtouch.models.touch import Normalizer, touch_input
+from cmtouch.models.touch import Normalizer
 from cmtouch.train import EpisodeBatches, PretrainConfig, load_encoder, pretrain, read_loss_csv
 
 torch.set_num_threads(1)

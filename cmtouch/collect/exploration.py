@@ -34,8 +34,8 @@ import numpy as np
 import pandas as pd
 
 from cmtouch.collect.policies import Policy, make_policy
+from cmtouch.data.schema import CONTACTS, TOUCH_INPUT_KEYS, touch_input
 from cmtouch.files import atomic_write_npz, atomic_write_text
-from cmtouch.models.touch import TOUCH_KEYS, touch_input
 from cmtouch.sim.env import EnvConfig, TouchEnv, rollout
 from cmtouch.sim.hand import FINGERS, distal_geom
 
@@ -158,12 +158,12 @@ def run_policy_episode(env: TouchEnv, policy: Policy, class_id: int, index: int,
     """
     env_seed, pol_seed = episode_seeds(seed, class_id, index)
     policy.reset(pol_seed)
-    seen: dict[str, list[np.ndarray]] = {k: [] for k in TOUCH_KEYS}
+    seen: dict[str, list[np.ndarray]] = {k: [] for k in TOUCH_INPUT_KEYS}
     contacts, points = [], []
     for ts, _, next_ts in rollout(env, policy, env_seed, class_id):
-        for k in TOUCH_KEYS:
+        for k in TOUCH_INPUT_KEYS:
             seen[k].append(ts.observation[k])
-        contacts.append(next_ts.observation["contacts"])
+        contacts.append(next_ts.observation[CONTACTS])
         if contact_points:
             points.append(fingertip_contact_points(env))
     inputs = touch_input({k: np.stack(v) for k, v in seen.items()})

@@ -44,7 +44,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from cmtouch.collect.policies import Policy
-from cmtouch.sim.env import KEY_POS, KEY_TOUCH, KEY_VEL
+from cmtouch.data.schema import CONTACTS, JOINTS_POS, JOINTS_VEL, SPATIAL_TOUCH
 from cmtouch.sim.hand import NUM_ACTUATORS
 
 #: Blind observation size: 24 joint angles + 24 velocities + 15 touch + 5 contacts.
@@ -70,17 +70,17 @@ def encode_observation(observation: Mapping[str, np.ndarray]) -> np.ndarray:
     Raises:
       ValueError: if a required key is missing.
     """
-    for key in (KEY_POS, KEY_VEL, KEY_TOUCH):
+    for key in (JOINTS_POS, JOINTS_VEL, SPATIAL_TOUCH):
         if key not in observation:
             raise ValueError(f"MPO observation lacks {key!r} (has {sorted(observation)})")
-    contacts = observation.get("contacts")
+    contacts = observation.get(CONTACTS)
     if contacts is None:
         # Contact flags are derivable from touch: any force on the fingertip.
-        contacts = np.asarray(observation[KEY_TOUCH]).reshape(5, 3).sum(1) > 0
+        contacts = np.asarray(observation[SPATIAL_TOUCH]).reshape(5, 3).sum(1) > 0
     return np.concatenate([
-        np.asarray(observation[KEY_POS], np.float32),
-        0.1 * np.asarray(observation[KEY_VEL], np.float32),
-        np.log1p(np.abs(np.asarray(observation[KEY_TOUCH], np.float32))),
+        np.asarray(observation[JOINTS_POS], np.float32),
+        0.1 * np.asarray(observation[JOINTS_VEL], np.float32),
+        np.log1p(np.abs(np.asarray(observation[SPATIAL_TOUCH], np.float32))),
         np.asarray(contacts, np.float32),
     ]).astype(np.float32)
 

@@ -16,11 +16,11 @@ from collections.abc import Callable
 import dm_env
 import numpy as np
 
-from cmtouch.sim.env import KEY_POS, KEY_TOUCH, KEY_VEL
+from cmtouch.data.schema import CONTACTS, JOINTS_POS, JOINTS_VEL, SPATIAL_TOUCH
 from cmtouch.sim.hand import NUM_ACTUATORS
 
 #: Observation keys a blind policy may read.
-BLIND_KEYS = (KEY_POS, KEY_VEL, KEY_TOUCH, "contacts")
+BLIND_KEYS = (JOINTS_POS, JOINTS_VEL, SPATIAL_TOUCH, CONTACTS)
 
 # Actuator indices (order of the hand's actuators, see cmtouch.sim.hand):
 # WRJ1 WRJ0 | FFJ3 FFJ2 FFJ1 | MFJ3 MFJ2 MFJ1 | RFJ3 RFJ2 RFJ1 | LFJ4 LFJ3 LFJ2 LFJ1 | THJ4..THJ0
@@ -141,11 +141,11 @@ class ScriptedGraspPolicy(Policy):
         self.grip: list[np.ndarray | None] = [None] * 5
 
     def act(self, observation: dict) -> np.ndarray:
-        q = np.asarray(observation[KEY_POS])[_ACTUATED_JOINTS]
-        if "contacts" in observation:
-            touching = np.asarray(observation["contacts"], bool)
+        q = np.asarray(observation[JOINTS_POS])[_ACTUATED_JOINTS]
+        if CONTACTS in observation:
+            touching = np.asarray(observation[CONTACTS], bool)
         else:  # any force on the fingertip (also finger-on-finger)
-            touching = np.asarray(observation[KEY_TOUCH]).reshape(5, 3)[:, 0] > 0.05
+            touching = np.asarray(observation[SPATIAL_TOUCH]).reshape(5, 3)[:, 0] > 0.05
         v = 4.0 * (self.aim - q)                # aim the non-flexing joints
         self.phase_t += 1
         if self.phase in ("close", "hold"):

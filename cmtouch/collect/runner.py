@@ -224,7 +224,7 @@ class EpisodeWorker:
         c = self.config
         env = self._env(class_id)
         self.policy.reset(policy_seed)
-        obs_keys = (schema.JOINTS_POS, schema.JOINTS_VEL, schema.SPATIAL_TOUCH, "spatial_touch_grid", "contacts")
+        obs_keys = (schema.JOINTS_POS, schema.JOINTS_VEL, schema.SPATIAL_TOUCH, schema.SPATIAL_TOUCH_GRID, schema.CONTACTS)
         rec: dict[str, list[np.ndarray]] = {k: [] for k in obs_keys + (schema.ACTIONS, schema.CAMERA)}
         # The environment's episode length is c.episode_steps (make_env_config), and instabilities raise.
         for ts, action, _ in rollout(env, self.policy, env_seed, class_id, pose if c.dataset == "ycb" else None):
@@ -246,8 +246,8 @@ class EpisodeWorker:
             schema.JOINTS_VEL: np.stack(rec[schema.JOINTS_VEL]).astype(np.float32),
             schema.SPATIAL_TOUCH: np.stack(rec[schema.SPATIAL_TOUCH]).astype(np.float32),
             schema.ACTIONS: np.stack(rec[schema.ACTIONS]),
-            schema.SPATIAL_TOUCH_GRID: np.stack(rec["spatial_touch_grid"]).reshape(t, -1).astype(np.float32),
-            schema.CONTACTS: np.stack(rec["contacts"]).astype(np.uint8),
+            schema.SPATIAL_TOUCH_GRID: np.stack(rec[schema.SPATIAL_TOUCH_GRID]).reshape(t, -1).astype(np.float32),
+            schema.CONTACTS: np.stack(rec[schema.CONTACTS]).astype(np.uint8),
             schema.OBJECT_ID: int(class_id),
             schema.ORIENTATION_ID: int(pose),
             schema.EPISODE_INDEX: int(index),

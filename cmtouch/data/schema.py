@@ -23,13 +23,16 @@ scalar class id, ``dim > 1`` is a one-hot row (its argmax is the id); one row,
 or one row per step that all agree. We always write the scalar form
 (``dim == 1``, one value). ``orientation_id`` exists only for YCB: it is
 written only when it is ``>= 0`` and decodes to ``-1`` when absent.
+
+The key names here are the one definition the whole package uses (the
+simulator's observations included): this module imports nothing from cmtouch.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -702,24 +705,27 @@ def decode_episode(
     return out
 
 
-def touch_input(episode: Mapping[str, Any]) -> np.ndarray:
+def touch_input(episode: Mapping[str, Any], keys: Sequence[str] = TOUCH_INPUT_KEYS) -> np.ndarray:
     """The touch encoder's per-step input: concat(joints_pos, joints_vel, spatial_touch).
 
     Args:
-      episode: an episode dict with the three touch keys.
+      episode: an episode dict (the data contract) or a stack of observations.
+      keys: the arrays to concatenate along the feature axis, in order
+        (default :data:`TOUCH_INPUT_KEYS`).
 
     Returns:
-      float32 [T, 63] (with the contract's dims).
+      float32 [T, sum of dims] ([T, 63] with the default keys and the contract's dims).
 
     Raises:
-      SchemaError: a key is missing or the lengths differ.
+      SchemaError: a key is missing, an array is not [T, dim], or the arrays disagree on T.
     """
-    missing = [k for k in TOUCH_INPUT_KEYS if k not in episode]
+    missing = [k for k in keys if k not in episode]
     if missing:
-        raise SchemaError(f"episode lacks touch key(s) {missing}")
-    parts = [np.asarray(episode[k], np.float32) for k in TOUCH_INPUT_KEYS]
+        raise SchemaError(f"touch_input: episode has no key(s) {missing} (has {sorted(episode)})")
+    parts = [np.asarray(episode[k], np.float32) for k in keys]
     if any(p.ndim != 2 or p.shape[0] != parts[0].shape[0] for p in parts):
-        raise SchemaError(f"touch arrays must be [T, dim] with one T, got {[list(p.shape) for p in parts]}")
+        raise SchemaError(f"touch_input: keys {list(keys)} must be [T, dim] with one T, "
+                          f"got {[list(p.shape) for p in parts]}")
     return np.concatenate(parts, axis=1)
 
 

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from cmtouch.data import schema
+
 _FINGERTIPS = np.array([[16, 16], [16, 48], [32, 32], [48, 16], [48, 48]], dtype=np.float64)
 
 
@@ -79,14 +81,14 @@ def synthetic_paired_episodes(
         actions = rng.uniform(-1, 1, size=(T, 20))
         episodes.append(
             {
-                "camera": camera,
-                "shadowhand_motor/joints_pos": joints_pos.astype(np.float32),
-                "shadowhand_motor/joints_vel": joints_vel.astype(np.float32),
-                "shadowhand_motor/spatial_touch": touch.astype(np.float32),
-                "actions": actions.astype(np.float32),
-                "object_id": int(cls),
-                "orientation_id": -1,
-                "episode_index": int(i),
+                schema.CAMERA: camera,
+                schema.JOINTS_POS: joints_pos.astype(np.float32),
+                schema.JOINTS_VEL: joints_vel.astype(np.float32),
+                schema.SPATIAL_TOUCH: touch.astype(np.float32),
+                schema.ACTIONS: actions.astype(np.float32),
+                schema.OBJECT_ID: int(cls),
+                schema.ORIENTATION_ID: -1,
+                schema.EPISODE_INDEX: int(i),
             }
         )
     return episodes

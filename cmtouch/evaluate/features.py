@@ -31,46 +31,33 @@ import numpy as np
 import torch
 from torch import nn
 
+from cmtouch.data.schema import touch_input
 from cmtouch.files import atomic_write_npz
-from cmtouch.models.touch import TOUCH_INPUT_DIM, TOUCH_KEYS, touch_input
+from cmtouch.models.touch import TOUCH_INPUT_DIM
 
 POOLINGS: tuple[str, ...] = ("last", "mean", "last+mean")
 RAW_FEATURES: tuple[str, ...] = ("mean+max", "last")
-TOUCH_DIM = TOUCH_INPUT_DIM
 _CACHE_VERSION = 1
 
 
-def touch_inputs(episode: Mapping[str, Any]) -> np.ndarray:
-    """The encoder's per-step input of one episode, checked to be 63 wide.
-
-    Args:
-      episode: dict with the official keys (see ``TOUCH_KEYS``).
-
-    Returns:
-      float32 ``[T, 63]``: concat(joints_pos, joints_vel, spatial_touch)
-      (``cmtouch.models.touch.touch_input``, the one place that builds it).
-
-    Raises:
-      ValueError: a key is missing or the shapes do not line up.
-    """
-    out = touch_input(episode, TOUCH_KEYS)
-    if out.shape[1] != TOUCH_DIM:
-        raise ValueError(f"touch input has {out.shape[1]} dims, expected {TOUCH_DIM}")
-    return out
-
-
 def stack_touch_inputs(episodes: list[Mapping[str, Any]]) -> np.ndarray:
-    """Stacks ``touch_inputs`` of equally long episodes into ``[N, T, 63]``.
+    """Stacks the touch inputs of equally long episodes into ``[N, T, 63]``.
 
     Args:
       episodes: episodes with the official keys.
 
     Returns:
-      float32 ``[N, T, 63]``.
+      float32 ``[N, T, 63]``: each episode's ``cmtouch.data.schema.touch_input``.
+
+    Raises:
+      ValueError: no episodes, a key missing, an input not 63 wide, or episodes of different lengths.
     """
     if not episodes:
         raise ValueError("no episodes to stack")
-    arrays = [touch_inputs(e) for e in episodes]
+    arrays = [touch_input(e) for e in episodes]
+    widths = {a.shape[1] for a in arrays}
+    if widths != {TOUCH_INPUT_DIM}:
+        raise ValueError(f"touch input has {sorted(widths)} dims, expected {TOUCH_INPUT_DIM}")
     if len({a.shape for a in arrays}) != 1:
         raise ValueError(f"episodes differ in length: {sorted({a.shape[0] for a in arrays})}")
     return np.stack(arrays)

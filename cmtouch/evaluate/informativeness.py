@@ -24,16 +24,16 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from cmtouch.data.schema import TOUCH_INPUT_KEYS, touch_input
 from cmtouch.evaluate.features import raw_features
 from cmtouch.files import atomic_write_text
-from cmtouch.models.touch import TOUCH_KEYS, touch_input
 
 # ---------------------------------------------------------------------------
 # Classifier inputs
 # ---------------------------------------------------------------------------
 
 
-def informativeness_inputs(episodes: Iterable[Mapping[str, Any]], keys: Sequence[str] = TOUCH_KEYS) -> dict[str, np.ndarray]:
+def informativeness_inputs(episodes: Iterable[Mapping[str, Any]], keys: Sequence[str] = TOUCH_INPUT_KEYS) -> dict[str, np.ndarray]:
     """The classifier's input from stored episodes (e.g. a collection's shards, read in order).
 
     Args:

@@ -157,7 +157,7 @@ def load_pool(data_dir: str | Path, dataset: str, *, verify: bool = True, allow_
       ValueError: a bad dataset (naming the file), or NaN/Inf in an episode (naming it).
     """
     from cmtouch.data.dataset import resolve_dataset
-    from cmtouch.evaluate.features import TOUCH_KEYS
+    from cmtouch.data.schema import TOUCH_INPUT_KEYS
 
     root = Path(data_dir) / dataset
     files = resolve_dataset(root, verify=verify, allow_incomplete=allow_incomplete)
@@ -166,8 +166,8 @@ def load_pool(data_dir: str | Path, dataset: str, *, verify: bool = True, allow_
     if not files.test_paths:
         raise FileNotFoundError(f"no held-out episodes under {root} ({files.held_out_rule})")
     episodes, is_test = [], []
-    for ep, held in files.iter_labelled("all", keys=TOUCH_KEYS):
-        for key in TOUCH_KEYS:
+    for ep, held in files.iter_labelled("all", keys=TOUCH_INPUT_KEYS):
+        for key in TOUCH_INPUT_KEYS:
             if not np.all(np.isfinite(np.asarray(ep[key]))):
                 raise ValueError(f"{root}: episode {ep.get('episode_index', len(episodes))} (object "
                                  f"{int(np.asarray(ep['object_id']).ravel()[0])}) has NaN/Inf in {key!r}")

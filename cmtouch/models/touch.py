@@ -18,45 +18,14 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from cmtouch.data.schema import TOUCH_INPUT_KEYS, touch_input, touch_input_dim
 from cmtouch.models.init import paper_init_
 
-TOUCH_KEYS: tuple[str, ...] = (
-    "shadowhand_motor/joints_pos",
-    "shadowhand_motor/joints_vel",
-    "shadowhand_motor/spatial_touch",
-)
 PAPER_HIDDEN: tuple[int, ...] = (256, 256, 256, 128)
-TOUCH_INPUT_DIM = 63
+TOUCH_INPUT_DIM = touch_input_dim()  # 63
 # A dimension whose training std is below this is constant (e.g. a fingertip
 # that never touched anything): it is centred but not scaled, so it cannot blow up.
 _MIN_STD = 1e-6
-
-
-def touch_input(episode: Mapping[str, np.ndarray], keys: Sequence[str] = TOUCH_KEYS) -> np.ndarray:
-    """Builds the touch encoder's per-step input of one episode.
-
-    Args:
-      episode: episode dict (data contract of the project).
-      keys: keys to concatenate along the feature axis, in order.
-
-    Returns:
-      float32 [T, sum of dims] (63 with the default keys).
-
-    Raises:
-      ValueError: a key is missing or the arrays disagree on T.
-    """
-    parts = []
-    for key in keys:
-        if key not in episode:
-            raise ValueError(f"touch_input: episode has no key {key!r} (has {sorted(episode)})")
-        a = np.asarray(episode[key], dtype=np.float32)
-        if a.ndim != 2:
-            raise ValueError(f"touch_input: {key!r} must be [T, dim], got shape {a.shape}")
-        parts.append(a)
-    lengths = {p.shape[0] for p in parts}
-    if len(lengths) != 1:
-        raise ValueError(f"touch_input: keys {list(keys)} disagree on T: {[p.shape[0] for p in parts]}")
-    return np.concatenate(parts, axis=1)
 
 
 class Normalizer(nn.Module):
@@ -98,7 +67,7 @@ class Normalizer(nn.Module):
         """Computes stats over all rows of all arrays (float64 accumulation, one pass).
 
         Args:
-          arrays: iterable of [T_i, D] arrays (e.g. ``touch_input`` of each training episode).
+          arrays: iterable of [T_i, D] arrays (e.g. ``cmtouch.data.schema.touch_input`` of each training episode).
 
         Returns:
           The normaliser; dimensions with std < 1e-6 get std 1.
@@ -135,7 +104,9 @@ class Normalizer(nn.Module):
         return cls((shift + mean_d).astype(np.float32), std.astype(np.float32))
 
     @classmethod
-    def from_episodes(cls, episodes: Iterable[Mapping[str, np.ndarray]], keys: Sequence[str] = TOUCH_KEYS) -> Normalizer:
+    def from_episodes(
+        cls, episodes: Iterable[Mapping[str, np.ndarray]], keys: Sequence[str] = TOUCH_INPUT_KEYS
+    ) -> Normalizer:
         """Stats of ``touch_input`` over episodes (pass the *training* split only)."""
         return cls.from_arrays(touch_input(ep, keys) for ep in episodes)
 

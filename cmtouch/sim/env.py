@@ -30,6 +30,7 @@ import mujoco
 import numpy as np
 from dm_env import specs
 
+from cmtouch.data import schema
 from cmtouch.data.objects import NUM_POSES, NUM_YCB_CLASSES, ycb_object_id
 from cmtouch.sim import props as props_lib
 from cmtouch.sim.hand import NUM_ACTUATORS, NUM_FINGERS, NUM_JOINTS
@@ -44,12 +45,6 @@ from cmtouch.sim.scene import (
     object_top,
 )
 from cmtouch.sim.touch import CHANNELS, GRID, TouchSensor, reduce_grid
-
-KEY_POS = "shadowhand_motor/joints_pos"
-KEY_VEL = "shadowhand_motor/joints_vel"
-KEY_TOUCH = "shadowhand_motor/spatial_touch"
-KEY_GRID = "spatial_touch_grid"
-KEY_CAMERA = "camera"
 
 
 class SimulationUnstableError(RuntimeError):
@@ -341,7 +336,7 @@ class TouchEnv(dm_env.Environment):
                 "NaN/Inf state or MuJoCo warning"
             )
         obs = self._observation(unstable=not stable)
-        reward = self.task.reward(obs["contacts"])
+        reward = self.task.reward(obs[schema.CONTACTS])
         if not stable or self._t >= self.config.episode_steps:
             self._done = True
             return dm_env.termination(reward, obs) if not stable else dm_env.truncation(reward, obs)
@@ -350,17 +345,18 @@ class TouchEnv(dm_env.Environment):
     def observation_spec(self) -> dict[str, specs.Array]:
         cfg = self.config
         out = {
-            KEY_POS: specs.Array((NUM_JOINTS,), np.float32, KEY_POS),
-            KEY_VEL: specs.Array((NUM_JOINTS,), np.float32, KEY_VEL),
-            KEY_TOUCH: specs.Array((NUM_FINGERS * CHANNELS,), np.float32, KEY_TOUCH),
-            KEY_GRID: specs.Array((NUM_FINGERS, GRID, GRID, CHANNELS), np.float32, KEY_GRID),
-            "object_id": specs.Array((), np.int32, "object_id"),
-            "orientation_id": specs.Array((), np.int32, "orientation_id"),
-            "contacts": specs.Array((NUM_FINGERS,), bool, "contacts"),
+            schema.JOINTS_POS: specs.Array((NUM_JOINTS,), np.float32, schema.JOINTS_POS),
+            schema.JOINTS_VEL: specs.Array((NUM_JOINTS,), np.float32, schema.JOINTS_VEL),
+            schema.SPATIAL_TOUCH: specs.Array((NUM_FINGERS * CHANNELS,), np.float32, schema.SPATIAL_TOUCH),
+            schema.SPATIAL_TOUCH_GRID: specs.Array((NUM_FINGERS, GRID, GRID, CHANNELS), np.float32,
+                                                   schema.SPATIAL_TOUCH_GRID),
+            schema.OBJECT_ID: specs.Array((), np.int32, schema.OBJECT_ID),
+            schema.ORIENTATION_ID: specs.Array((), np.int32, schema.ORIENTATION_ID),
+            schema.CONTACTS: specs.Array((NUM_FINGERS,), bool, schema.CONTACTS),
             "unstable": specs.Array((), bool, "unstable"),
         }
         if cfg.render:
-            out[KEY_CAMERA] = specs.Array((cfg.image_size, cfg.image_size, 3), np.uint8, KEY_CAMERA)
+            out[schema.CAMERA] = specs.Array((cfg.image_size, cfg.image_size, 3), np.uint8, schema.CAMERA)
         return out
 
     def action_spec(self) -> specs.BoundedArray:
@@ -389,17 +385,17 @@ class TouchEnv(dm_env.Environment):
         assert p is not None and self.episode is not None
         grid, contacts = p.touch_grid()
         obs = {
-            KEY_POS: p.joint_positions(),
-            KEY_VEL: p.joint_velocities(),
-            KEY_TOUCH: reduce_grid(grid),
-            KEY_GRID: grid,
-            "object_id": np.int32(self.episode.object_id),
-            "orientation_id": np.int32(self.episode.pose_id),
-            "contacts": contacts,
+            schema.JOINTS_POS: p.joint_positions(),
+            schema.JOINTS_VEL: p.joint_velocities(),
+            schema.SPATIAL_TOUCH: reduce_grid(grid),
+            schema.SPATIAL_TOUCH_GRID: grid,
+            schema.OBJECT_ID: np.int32(self.episode.object_id),
+            schema.ORIENTATION_ID: np.int32(self.episode.pose_id),
+            schema.CONTACTS: contacts,
             "unstable": np.bool_(unstable),
         }
         if self.config.render:
-            obs[KEY_CAMERA] = p.render(self.config.image_size)
+            obs[schema.CAMERA] = p.render(self.config.image_size)
         return obs
 
 
