@@ -23,7 +23,7 @@ import pandas as pd
 from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate.features import cached_features
 from cmtouch.evaluate.fewshot import FewShotConfig
-from cmtouch.evaluate.run import load_frozen_encoder, load_pool
+from cmtouch.evaluate.run import find_checkpoint, load_frozen_encoder, load_pool
 from cmtouch.files import atomic_write_text
 from cmtouch.pretrain_plan import run_dir
 
@@ -142,6 +142,32 @@ def write(curve: pd.DataFrame, summary: pd.DataFrame, out_dir: str | os.PathLike
     out = Path(out_dir)
     return {"runs": atomic_write_text(out / "compute_curve.csv", curve.to_csv(index=False)),
             "summary": atomic_write_text(out / "compute_curve_summary.csv", summary.to_csv(index=False))}
+
+
+def tsne_panels(data: Path, checkpoints: Path, objective: str, dataset: str, *, cache: Path, pooling: str,
+                pretrain_seed: int = 0) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Frozen features of one objective's untrained (step 0) and final encoders on a dataset's test episodes.
+
+    Args:
+      data: dataset root (``load_pool``).
+      checkpoints: pretraining root; the ``<dataset>-all`` run of ``pretrain_seed`` is used.
+      objective: whose encoders.
+      dataset: whose test episodes.
+      cache: feature cache.
+      pooling: the episode feature.
+      pretrain_seed: which pretraining run.
+
+    Returns:
+      (panel title → ``[N, F]`` features, ``[N]`` class ids): the input of :func:`tsne_figure`.
+    """
+    pool = load_pool(data, dataset)
+    assert pool.inputs is not None
+    test = np.flatnonzero(pool.is_test)
+    panels = {}
+    for title, step in ((f"random encoder (step 0 of {objective})", 0), (f"{objective}, final checkpoint", None)):
+        path = find_checkpoint(checkpoints, objective, dataset, "all", step, pretrain_seed)
+        panels[title] = cached_features(load_frozen_encoder(path), path, pool.inputs, cache, pooling=pooling)[test]
+    return panels, np.asarray(pool.object_id)[test]
 
 
 def tsne_figure(features: dict[str, np.ndarray], labels: np.ndarray, stem: str | os.PathLike[str], seed: int = 0) -> list[Path]:

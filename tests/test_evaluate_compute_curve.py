@@ -1,0 +1,30 @@
+"""The compute curve's feature-space panels: the untrained and the final encoder of one objective."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from cmtouch.data.synthetic import synthetic_paired_episodes
+from cmtouch.data.tfrecord import write_episodes
+from cmtouch.evaluate import compute_curve as cc
+from cmtouch.pretrain_plan import run_dir
+from cmtouch.train import PretrainConfig, pretrain
+
+
+def test_tsne_panels_are_the_step0_and_final_features_of_the_test_episodes(tmp_path: Path) -> None:
+    episodes = synthetic_paired_episodes(12, 8, seed=0)  # stored frames are 64 px
+    (tmp_path / "data" / "props").mkdir(parents=True)
+    write_episodes(tmp_path / "data" / "props" / "props_train.tfrecord", episodes[:8])
+    write_episodes(tmp_path / "data" / "props" / "props_val.tfrecord", episodes[8:])  # the held-out episodes
+    cfg = PretrainConfig(objective="cmc", out_dir=str(run_dir(tmp_path / "pretrain", "cmc", "props", "all")), steps=2,
+                         batch_size=2, seq_len=8, vision_steps=3, ckpt_every=0, keep_steps=(0,), latent_dim=16,
+                         vision_channels=(4,), touch_hidden=(16,), head_hidden=8, image_size=16, lr=1e-3)
+    pretrain(cfg, synthetic_paired_episodes(8, 8, seed=0, image_size=16), progress=False)  # a small vision net
+    panels, labels = cc.tsne_panels(tmp_path / "data", tmp_path / "pretrain", "cmc", "props", cache=tmp_path / "features",
+                                    pooling="last")
+    assert list(panels) == ["random encoder (step 0 of cmc)", "cmc, final checkpoint"]
+    assert labels.tolist() == [int(e["object_id"]) for e in episodes[8:]]
+    untrained, final = panels.values()
+    assert untrained.shape == final.shape == (4, 16) and not np.allclose(untrained, final)
