@@ -25,6 +25,7 @@ import json
 import platform
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -116,6 +117,78 @@ def save_checkpoint(path: Path, learner: MPOLearner, replay: ReplayBuffer, rng: 
     atomic_write_bytes(path, buf.getvalue())
 
 
+@dataclass
+class _Run:
+    """What a training run checkpoints: the learner, its replay and random streams, and its progress.
+
+    Attributes:
+      learner: the MPO learner.
+      replay: the n-step replay buffer.
+      rng: the action noise.
+      batch_rng: the replay sampling.
+      episode: episodes done.
+      env_steps: environment steps done.
+      wall_before: wall time of the sessions before this one (seconds).
+      rows: the learning curve, one ``CURVE_FIELDS`` row per episode.
+    """
+
+    learner: MPOLearner
+    replay: ReplayBuffer
+    rng: np.random.Generator
+    batch_rng: np.random.Generator
+    episode: int = 0
+    env_steps: int = 0
+    wall_before: float = 0.0
+    rows: list[dict] = field(default_factory=list)
+
+    def save(self, path: Path, wall: float) -> None:
+        """Checkpoints the run (``save_checkpoint``); ``wall`` is the run's total wall time so far."""
+        save_checkpoint(path, self.learner, self.replay, self.rng, self.episode, self.env_steps, wall, self.rows,
+                        self.batch_rng)
+
+
+def _restore(run: _Run, ckpt: Path, seed: int, log) -> None:
+    """Loads the checkpoint ``ckpt`` (written by ``save_checkpoint``) into ``run``."""
+    state = torch.load(ckpt, map_location="cpu", weights_only=True)
+    run.learner.load_state_dict(state["learner"])
+    run.replay.load_state_dict({k: (v.numpy() if isinstance(v, torch.Tensor) else v) for k, v in state["replay"].items()})
+    _restore_rng(run.rng, state["rng"])
+    run.episode, run.env_steps, run.wall_before = int(state["episode"]), int(state["env_steps"]), float(state["wall"])
+    run.rows = json.loads(state["curve"])
+    if state.get("batch_rng") is not None:
+        _restore_rng(run.batch_rng, state["batch_rng"])
+    else:  # checkpoints of older runs: a fresh stream per resume point
+        run.batch_rng = np.random.default_rng([seed + 7, run.episode])
+    log(f"resumed from {ckpt}: episode {run.episode}, {run.env_steps} env steps")
+
+
+def _run_episode(env: TouchEnv, run: _Run, config: MPOConfig, episode_seed: int, update_every: int, warmup: int,
+                 stats: dict[str, float]) -> tuple[float, dict[str, float]]:
+    """Plays one episode with the stochastic policy, filling the replay and updating the learner on the way.
+
+    Returns:
+      (the episode's return, the learner's statistics of its last update, or ``stats`` if none ran).
+    """
+    ts = env.reset_to(episode_seed)
+    nstep = NStepAccumulator(config.n_step, config.gamma)
+    obs = encode_observation(blind_observation(ts.observation))
+    ret = 0.0  # reward = fingertips in contact, so the return is the contact count
+    while not ts.last():
+        act = run.learner.act(obs, run.rng, stochastic=True)
+        ts = env.step(act)
+        next_obs = encode_observation(blind_observation(ts.observation))
+        unstable = bool(ts.observation["unstable"])
+        # A diverged simulation ends with no bootstrap and no reward credit.
+        reward = 0.0 if unstable else float(ts.reward)
+        nstep.push(obs, act.astype(np.float32), reward, next_obs, terminal=unstable, last=ts.last(), out=run.replay)
+        obs = next_obs
+        ret += reward
+        run.env_steps += 1
+        if run.env_steps >= warmup and run.env_steps % update_every == 0:
+            stats = run.learner.update(run.replay.sample(config.batch_size, run.batch_rng))
+    return ret, stats
+
+
 def train(steps: int, seed: int, dataset: str, run_dir: Path, out_dir: Path, *, update_every: int = 2,
           warmup: int = 2000, replay_size: int = 100_000, checkpoint_every: int = 25,
           config: MPOConfig = MPOConfig(), episode_steps: int = 200, command: str = "",
@@ -143,68 +216,47 @@ def train(steps: int, seed: int, dataset: str, run_dir: Path, out_dir: Path, *, 
     torch.set_num_threads(1)
     env = TouchEnv(EnvConfig(dataset=dataset, episode_steps=episode_steps, render=False, on_instability="flag",
                              **TRAINING_PLACEMENT), seed)
-    learner = MPOLearner(OBS_DIM, NUM_ACTUATORS, config, seed=seed)
-    replay = ReplayBuffer(replay_size, OBS_DIM, NUM_ACTUATORS)
-    rng = np.random.default_rng(seed)
-    batch_rng = np.random.default_rng(seed + 7)
+    run = _Run(MPOLearner(OBS_DIM, NUM_ACTUATORS, config, seed=seed), ReplayBuffer(replay_size, OBS_DIM, NUM_ACTUATORS),
+               np.random.default_rng(seed), np.random.default_rng(seed + 7))
     ckpt = run_dir / "checkpoint.pt"
-    episode, env_steps, wall_before, rows = 0, 0, 0.0, []
     if ckpt.is_file():
-        state = torch.load(ckpt, map_location="cpu", weights_only=True)
-        learner.load_state_dict(state["learner"])
-        replay.load_state_dict({k: (v.numpy() if isinstance(v, torch.Tensor) else v) for k, v in state["replay"].items()})
-        _restore_rng(rng, state["rng"])
-        episode, env_steps, wall_before = int(state["episode"]), int(state["env_steps"]), float(state["wall"])
-        rows = json.loads(state["curve"])
-        if state.get("batch_rng") is not None:
-            _restore_rng(batch_rng, state["batch_rng"])
-        else:  # checkpoints of older runs: a fresh stream per resume point
-            batch_rng = np.random.default_rng([seed + 7, episode])
-        log(f"resumed from {ckpt}: episode {episode}, {env_steps} env steps")
+        _restore(run, ckpt, seed, log)
     start, cpu_start = time.perf_counter(), time.process_time()
     stats: dict[str, float] = {"q": float("nan"), "temperature": float("nan"), "policy_std": float("nan")}
-    while env_steps < steps:
-        ts = env.reset_to(seed * 1_000_003 + episode)
-        obj = env.episode.object_id if env.episode else -1
-        nstep = NStepAccumulator(config.n_step, config.gamma)
-        obs = encode_observation(blind_observation(ts.observation))
-        ret = 0.0  # reward = fingertips in contact, so the return is the contact count
-        while not ts.last():
-            act = learner.act(obs, rng, stochastic=True)
-            ts = env.step(act)
-            next_obs = encode_observation(blind_observation(ts.observation))
-            unstable = bool(ts.observation["unstable"])
-            # A diverged simulation ends with no bootstrap and no reward credit.
-            reward = 0.0 if unstable else float(ts.reward)
-            nstep.push(obs, act.astype(np.float32), reward, next_obs, terminal=unstable, last=ts.last(), out=replay)
-            obs = next_obs
-            ret += reward
-            env_steps += 1
-            if env_steps >= warmup and env_steps % update_every == 0:
-                stats = learner.update(replay.sample(config.batch_size, batch_rng))
-        episode += 1
-        wall = wall_before + time.perf_counter() - start
-        rows.append({"episode": episode, "env_steps": env_steps, "return": ret,
-                     "mean_contacts": round(ret / max(1, env.step_count), 4), "object_id": obj,
-                     "wall_s": round(wall, 1), "q": round(stats["q"], 3),
-                     "temperature": round(stats["temperature"], 4), "policy_std": round(stats["policy_std"], 4)})
-        if episode % 10 == 0:
-            recent = np.mean([r["return"] for r in rows[-10:]])
-            log(f"episode {episode} steps {env_steps} return(10) {recent:.1f} q {stats['q']:.2f} "
+    while run.env_steps < steps:
+        ret, stats = _run_episode(env, run, config, seed * 1_000_003 + run.episode, update_every, warmup, stats)
+        run.episode += 1
+        wall = run.wall_before + time.perf_counter() - start
+        run.rows.append({"episode": run.episode, "env_steps": run.env_steps, "return": ret,
+                         "mean_contacts": round(ret / max(1, env.step_count), 4),
+                         "object_id": env.episode.object_id if env.episode else -1,
+                         "wall_s": round(wall, 1), "q": round(stats["q"], 3),
+                         "temperature": round(stats["temperature"], 4), "policy_std": round(stats["policy_std"], 4)})
+        if run.episode % 10 == 0:
+            recent = np.mean([r["return"] for r in run.rows[-10:]])
+            log(f"episode {run.episode} steps {run.env_steps} return(10) {recent:.1f} q {stats['q']:.2f} "
                 f"eta {stats['temperature']:.3f} std {stats['policy_std']:.3f} wall {wall:.0f}s")
-        if episode % checkpoint_every == 0:
-            save_checkpoint(ckpt, learner, replay, rng, episode, env_steps, wall, rows, batch_rng)
-    wall = wall_before + time.perf_counter() - start
+        if run.episode % checkpoint_every == 0:
+            run.save(ckpt, wall)
+    wall = run.wall_before + time.perf_counter() - start
     cpu_this_session = time.process_time() - cpu_start
-    save_checkpoint(ckpt, learner, replay, rng, episode, env_steps, wall, rows, batch_rng)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    stem = f"mpo_{dataset}"
-    last = [r["return"] for r in rows[-20:]]
-    first = [r["return"] for r in rows[:20]]
-    meta = {
-        "command": command, "seed": seed, "dataset": dataset, "env_steps": env_steps, "episodes": episode,
-        "learner_updates": learner.steps, "wall_time_s": round(wall, 1),
-        "cpu_time_s_last_session": round(cpu_this_session, 1), "resumed": bool(wall_before > 0),
+    run.save(ckpt, wall)
+    meta = _provenance(run, command=command, seed=seed, dataset=dataset, wall=wall, cpu_this_session=cpu_this_session,
+                       episode_steps=episode_steps, update_every=update_every, warmup=warmup,
+                       replay_size=replay_size, config=config)
+    _write_outputs(run, out_dir, f"mpo_{dataset}", meta)
+    return meta
+
+
+def _provenance(run: _Run, *, command: str, seed: int, dataset: str, wall: float, cpu_this_session: float,
+                episode_steps: int, update_every: int, warmup: int, replay_size: int, config: MPOConfig) -> dict:
+    """How the weights were produced: the JSON beside them (and the ``meta`` inside the actor file)."""
+    last = [r["return"] for r in run.rows[-20:]]
+    first = [r["return"] for r in run.rows[:20]]
+    return {
+        "command": command, "seed": seed, "dataset": dataset, "env_steps": run.env_steps, "episodes": run.episode,
+        "learner_updates": run.learner.steps, "wall_time_s": round(wall, 1),
+        "cpu_time_s_last_session": round(cpu_this_session, 1), "resumed": bool(run.wall_before > 0),
         "final_return_mean20": round(float(np.mean(last)), 2) if last else float("nan"),
         "initial_return_mean20": round(float(np.mean(first)), 2) if first else float("nan"),
         "episode_steps": episode_steps, "update_every": update_every, "warmup": warmup,
@@ -212,10 +264,14 @@ def train(steps: int, seed: int, dataset: str, run_dir: Path, out_dir: Path, *, 
                                                           vars(config).items()}),
         "torch": str(torch.__version__), "python": platform.python_version(),
     }
-    save_actor(learner, out_dir / f"{stem}.pt", meta)
-    write_curve(rows, out_dir / f"{stem}_curve.csv", out_dir / f"{stem}_curve.png")
+
+
+def _write_outputs(run: _Run, out_dir: Path, stem: str, meta: dict) -> None:
+    """Writes ``<stem>.pt`` (the actor), ``<stem>_curve.csv`` / ``.png`` and ``<stem>.json`` to ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    save_actor(run.learner, out_dir / f"{stem}.pt", meta)
+    write_curve(run.rows, out_dir / f"{stem}_curve.csv", out_dir / f"{stem}_curve.png")
     atomic_write_bytes(out_dir / f"{stem}.json", (json.dumps(meta, indent=2) + "\n").encode())
-    return meta
 
 
 def main(argv: list[str] | None = None) -> int:
