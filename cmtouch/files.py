@@ -1,4 +1,4 @@
-"""Atomic file writes, shared by every stage.
+"""Atomic file writes and file digests, shared by every stage.
 
 A file is written to a temporary name in its own directory
 (``.<name>.tmp-<pid>-<random>``, the pattern the collector cleans up after a
@@ -13,6 +13,7 @@ it for its own file name).
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import json
 import os
@@ -138,6 +139,15 @@ def atomic_writer(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
             os.unlink(tmp)
         raise
     fsync_dir(path.parent)
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """Hex sha256 of a file's bytes, streamed (4 MiB blocks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:

@@ -16,6 +16,8 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
+from cmtouch.files import sha256_file
+
 __all__ = ["LIBRARY_PARTS", "REPO_ROOT", "changed_files", "library_digest", "library_files"]
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -55,11 +57,7 @@ def library_files(root: str | os.PathLike[str] | None = None,
         else:
             continue
         for path in candidates:
-            h = hashlib.sha256()
-            with open(path, "rb") as f:
-                for chunk in iter(lambda: f.read(1 << 20), b""):  # noqa: B023 (called within this iteration)
-                    h.update(chunk)
-            out[path.relative_to(root).as_posix()] = h.hexdigest()
+            out[path.relative_to(root).as_posix()] = sha256_file(path)
     return dict(sorted(out.items()))
 
 

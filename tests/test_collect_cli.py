@@ -15,8 +15,9 @@ from pathlib import Path
 import pytest
 
 from cmtouch.collect import cli
-from cmtouch.collect.config import CollectConfig, parse_shard_name
+from cmtouch.collect.config import CollectConfig
 from cmtouch.collect.runner import collect
+from cmtouch.data.layout import parse_shard_name
 from cmtouch.data.tfrecord import iter_records
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -1,8 +1,8 @@
-"""Collection layout, determinism, growth, refusal and instability handling.
+"""Collection configuration, determinism, growth, refusal and instability handling.
 
 Tiny collections (props, 8-step episodes, no frames unless stated) keep this
-file fast; the YCB layout is tested as pure functions (building YCB scenes
-needs their collision parts, minutes on a cold cache).
+file fast; the YCB layout is tested as pure functions in test_data_layout.py
+(building YCB scenes needs their collision parts, minutes on a cold cache).
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ import pytest
 
 from cmtouch.collect import config as cfg
 from cmtouch.collect.config import CollectConfig
-from cmtouch.collect.manifest import ConfigMismatchError, Manifest, ManifestError
 from cmtouch.collect.runner import (
     CollectError,
     EpisodeWorker,
@@ -26,8 +25,8 @@ from cmtouch.collect.runner import (
     episode_seeds,
     shard_paths,
 )
-from cmtouch.data import schema
-from cmtouch.data.objects import NUM_CLASSES
+from cmtouch.data import layout, schema
+from cmtouch.data.manifest import ConfigMismatchError, Manifest, ManifestError
 from cmtouch.data.tfrecord import read_episodes
 
 TINY = {"dataset": "props", "per_class": 2, "classes": (0, 5, 7), "episode_steps": 8, "render": False,
@@ -47,41 +46,7 @@ def reference(tmp_path_factory) -> str:
     return d
 
 
-# -- layout (pure) -------------------------------------------------------------
-
-
-def test_index_identity_round_trip_and_stability():
-    for dataset in ("props", "ycb"):
-        n = NUM_CLASSES[dataset]
-        seen = set()
-        for c in range(n):
-            for k in range(130):
-                i = cfg.index_of(dataset, c, k)
-                cls, pose, rep, kk = cfg.identity_of(dataset, i)
-                assert (cls, kk) == (c, k)
-                assert (pose, rep) == cfg.pose_of(dataset, k)
-                seen.add(i)
-        assert len(seen) == n * 130  # Unique ids.
-    # The id does not depend on which classes were selected: it uses the full count.
-    assert cfg.index_of("props", 7, 3) == 3 * 48 + 7
-
-
-def test_ycb_poses_spread_evenly_and_nest():
-    poses = [cfg.pose_of("ycb", k)[0] for k in range(60)]
-    assert sorted(poses) == list(range(60))  # Every block of 60 visits every pose once.
-    for n in (1, 7, 59, 60, 61, 130, 600):
-        cells = cfg.cell_counts("ycb", n)
-        assert sum(cells.values()) == n
-        assert max(cells.values()) - min(cells.values()) <= (0 if n % 60 == 0 else 1)
-        # Counting the sequence directly agrees with the formula.
-        direct = np.bincount([cfg.pose_of("ycb", k)[0] for k in range(n)], minlength=60)
-        assert [cells[p] for p in range(60)] == direct.tolist()
-    # A partial block spreads over rotations rather than filling pose ids in order.
-    first12 = {cfg.pose_of("ycb", k)[0] // 5 for k in range(12)}
-    assert len(first12) >= 8
-    # per_pose M is exactly per_class 60·M.
-    assert CollectConfig(dataset="ycb", per_pose=3).count_per_class == 180
-    assert cfg.cell_counts("ycb", 180) == {p: 3 for p in range(60)}
+# -- configuration ---------------------------------------------------------------
 
 
 def test_parse_classes_and_config_errors():
@@ -107,18 +72,11 @@ def test_parse_classes_and_config_errors():
         CollectConfig(dataset="props")
     with pytest.raises(ValueError, match="workers"):
         CollectConfig(dataset="props", per_class=30, workers=0)
+    # per_pose M is exactly per_class 60·M.
+    assert CollectConfig(dataset="ycb", per_pose=3).count_per_class == 180
 
 
-def test_shard_layout_and_seeds():
-    assert cfg.shard_ranges(5, 2) == [(0, 2), (2, 4), (4, 5)]
-    # Test episodes get shards of their own, named with a "test" token.
-    assert cfg.shard_ranges(7, 3, test_per_class=2) == [(0, 2), (2, 5), (5, 7)]
-    test_name = cfg.shard_name("props", 7, 0, 2, test=True)
-    assert test_name.endswith("-test.tfrecord") and cfg.parse_shard_name(test_name) == ("props", 7, 0, 2)
-    name = cfg.shard_name("props", 7, 0, 50)
-    assert name == "props-c07-k0000000-0000050.tfrecord"
-    assert cfg.parse_shard_name(name) == ("props", 7, 0, 50)
-    assert cfg.parse_shard_name(".props-c07-k0000000-0000050.tfrecord.tmp-1-ab") is None
+def test_episode_seeds():
     a = episode_seeds("props", 0, 10)
     assert a == episode_seeds("props", 0, 10)
     assert len({a, episode_seeds("props", 0, 10, 1), episode_seeds("props", 1, 10),
@@ -305,7 +263,7 @@ def test_unstable_episodes_are_retried_and_counted(tmp_path):
     expected = {}
     for c in classes:
         for k in range(n):
-            i = cfg.index_of("props", c, k)
+            i = layout.index_of("props", c, k)
             a = 0
             while episode_seeds("props", 0, i, a)[1] % 3 == 0:
                 a += 1

@@ -20,11 +20,10 @@ from pathlib import Path
 import pytest
 
 from cmtouch import files, pipeline
-from cmtouch.collect import config as cfg
-from cmtouch.collect.manifest import Manifest, ShardRecord, machine_info, package_versions
 from cmtouch.data import dataset as ds
-from cmtouch.data import schema
+from cmtouch.data import layout, schema
 from cmtouch.data import tfrecord as tfr
+from cmtouch.data.manifest import Manifest, ShardRecord, machine_info, package_versions
 from cmtouch.locks import DirectoryLock, LockedError
 
 KEYS = (schema.JOINTS_POS, schema.SPATIAL_TOUCH)
@@ -39,10 +38,10 @@ def make_collection(out: Path, *, dataset: str = "props", classes=(0, 1), per_cl
     out.mkdir(parents=True, exist_ok=True)
     shards = {}
     for c in classes:
-        for start, end in cfg.shard_ranges(per_class, shard_size, test_per_class if test_names else 0):
-            name = cfg.shard_name(dataset, c, start, end, test=test_names and end <= test_per_class)
-            eps = [schema.random_episode(seed=cfg.index_of(dataset, c, k), length=4, object_id=c,
-                                         episode_index=cfg.index_of(dataset, c, k)) for k in range(start, end)]
+        for start, end in layout.shard_ranges(per_class, shard_size, test_per_class if test_names else 0):
+            name = layout.shard_name(dataset, c, start, end, test=test_names and end <= test_per_class)
+            eps = [schema.random_episode(seed=layout.index_of(dataset, c, k), length=4, object_id=c,
+                                         episode_index=layout.index_of(dataset, c, k)) for k in range(start, end)]
             sha = tfr.write_episodes(out / name, eps)
             shards[name] = ShardRecord(name=name, class_id=c, start=start, end=end, sha256=sha,
                                        bytes=(out / name).stat().st_size, poses={-1: end - start})
@@ -68,8 +67,8 @@ def collection(tmp_path) -> Path:
     return d
 
 
-TRAIN_IDS = sorted(cfg.index_of("props", c, k) for c in (0, 1) for k in range(1, 4))
-TEST_IDS = sorted(cfg.index_of("props", c, 0) for c in (0, 1))
+TRAIN_IDS = sorted(layout.index_of("props", c, k) for c in (0, 1) for k in range(1, 4))
+TEST_IDS = sorted(layout.index_of("props", c, 0) for c in (0, 1))
 
 
 def test_manifest_dataset_reads_exactly_its_shards_and_split(collection):

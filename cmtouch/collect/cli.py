@@ -95,8 +95,8 @@ def main(argv: list[str]) -> int:
     except ValueError as e:
         print(f"cmtouch collect: error: {e}", file=sys.stderr)
         return 2
-    from cmtouch.collect.manifest import ManifestError
     from cmtouch.collect.runner import CollectError, collect
+    from cmtouch.data.manifest import ManifestError
 
     try:
         manifest = collect(config, args.out, progress=not args.quiet)

@@ -2,7 +2,7 @@
 
 :func:`collect` turns a :class:`~cmtouch.collect.config.CollectConfig` into
 a directory of official-schema shards and a ``manifest.json``. The episode
-layout (ids, poses, seeds, shard ranges) is in :mod:`cmtouch.collect.config`;
+layout (ids, poses, seeds, shard ranges) is in :mod:`cmtouch.data.layout`;
 this module runs it.
 
 Parallelism. Workers (local processes started with ``spawn`` — MuJoCo's
@@ -21,7 +21,7 @@ files (left by a kill between a rename and the manifest's update) and
 collects whatever is missing. Rerunning with a larger count adds episodes;
 a final partial shard is superseded by the fuller one, reusing its records.
 A rerun whose settings would change the episodes' bytes is refused
-(:class:`~cmtouch.collect.manifest.ConfigMismatchError`) before anything is
+(:class:`~cmtouch.data.manifest.ConfigMismatchError`) before anything is
 touched.
 
 Instability. If the physics diverges (``SimulationUnstableError``) the
@@ -57,16 +57,16 @@ import numpy as np
 
 from cmtouch.collect import config as cfg
 from cmtouch.collect.config import CollectConfig
-from cmtouch.collect.manifest import (
+from cmtouch.data import layout, schema
+from cmtouch.data.manifest import (
     ConfigMismatchError,
     Manifest,
     ManifestError,
     ShardRecord,
     package_versions,
-    sha256_file,
 )
-from cmtouch.data import schema
 from cmtouch.data.tfrecord import RecordWriter, iter_records
+from cmtouch.files import sha256_file
 
 __all__ = [
     "CollectError",
@@ -108,7 +108,7 @@ def episode_seeds(dataset: str, seed: int, episode_index: int, attempt: int = 0)
     Returns:
       Two 64-bit seeds, a pure function of the arguments.
     """
-    ss = np.random.SeedSequence(int(seed), spawn_key=(cfg.DATASET_CODES[dataset], int(episode_index), int(attempt)))
+    ss = np.random.SeedSequence(int(seed), spawn_key=(layout.DATASET_CODES[dataset], int(episode_index), int(attempt)))
     env_seed, policy_seed = (int(x) for x in ss.generate_state(2, np.uint64))
     return env_seed, policy_seed
 
@@ -204,8 +204,8 @@ class EpisodeWorker:
         from cmtouch.sim.env import SimulationUnstableError
 
         c = self.config
-        index = cfg.index_of(c.dataset, class_id, k)
-        pose, _ = cfg.pose_of(c.dataset, k)
+        index = layout.index_of(c.dataset, class_id, k)
+        pose, _ = layout.pose_of(c.dataset, k)
         errors = []
         for attempt in range(c.max_attempts):
             env_seed, policy_seed = episode_seeds(c.dataset, c.seed, index, attempt)
@@ -538,7 +538,7 @@ def _clean_and_verify(manifest: Manifest, out_dir: str, dataset: str) -> None:
     """Removes stray temporaries and unlisted shards; checks every listed shard's sha256."""
     for name in os.listdir(out_dir):
         path = os.path.join(out_dir, name)
-        parsed = cfg.parse_shard_name(name)
+        parsed = layout.parse_shard_name(name)
         if _TMP_RE.match(name) or (parsed is not None and parsed[0] == dataset and name not in manifest.shards):
             os.unlink(path)
     for name, shard in sorted(manifest.shards.items()):
@@ -559,7 +559,7 @@ def _plan(config: CollectConfig, manifest: Manifest) -> tuple[list[_ShardPlan], 
         # Never shrink: a smaller request leaves what is there.
         target = max(config.count_per_class, on_disk)
         targets[c] = target
-        for start, end in cfg.shard_ranges(target, config.shard_size, config.test_per_class):
+        for start, end in layout.shard_ranges(target, config.shard_size, config.test_per_class):
             have = by_block.get((c, start))
             if have is not None and have.end >= end:
                 continue
@@ -631,12 +631,12 @@ def _run(config: CollectConfig, policy: str, out_dir: str, manifest: Manifest,
 
 def _write_shard(config: CollectConfig, out_dir: str, manifest: Manifest, plan: _ShardPlan,
                  results: Iterator[EpisodeResult], bar) -> None:
-    name = cfg.shard_name(config.dataset, plan.class_id, plan.start, plan.end,
+    name = layout.shard_name(config.dataset, plan.class_id, plan.start, plan.end,
                           test=plan.end <= config.test_per_class)
     path = os.path.join(out_dir, name)
     poses: dict[int, int] = {}
     for k in range(plan.start, plan.end):
-        p = cfg.pose_of(config.dataset, k)[0]
+        p = layout.pose_of(config.dataset, k)[0]
         poses[p] = poses.get(p, 0) + 1
     old = plan.reuse
     rec = ShardRecord(name=name, class_id=plan.class_id, start=plan.start, end=plan.end, sha256="", bytes=0,
@@ -653,7 +653,7 @@ def _write_shard(config: CollectConfig, out_dir: str, manifest: Manifest, plan: 
                 raise ManifestError(f"{old.name}: holds {writer.count} records, manifest says {old.count}")
         for k in plan.missing:
             r = next(results)
-            expected = cfg.index_of(config.dataset, plan.class_id, k)
+            expected = layout.index_of(config.dataset, plan.class_id, k)
             if r.episode_index != expected:  # The ordered map guarantees this; a bug otherwise.
                 raise CollectError(f"result for episode {r.episode_index} arrived in place of {expected}")
             writer.write(r.record)

@@ -45,22 +45,19 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from cmtouch.collect import config as cfg
-from cmtouch.collect.manifest import MANIFEST_NAME, Manifest, ManifestError, check_shard, sha256_file
 from cmtouch.data import tfrecord
+from cmtouch.data.layout import HELD_OUT_RE, index_of
+from cmtouch.data.manifest import MANIFEST_NAME, Manifest, ManifestError, check_shard
+from cmtouch.files import sha256_file
 
 __all__ = [
     "DUPLICATE_RE",
-    "HELD_OUT_RE",
     "DatasetError",
     "DatasetFiles",
     "IgnoredFilesWarning",
     "resolve_dataset",
 ]
 
-#: A held-out file of a directory without a manifest (the release's ``_val``, a ``-test`` shard).
-#: (``val``/``test`` as a word: ``_val.``, ``-test.``, ``-test (copy).``; not ``latest``)
-HELD_OUT_RE = re.compile(r"(?<![A-Za-z0-9])(val|test)(?![A-Za-z0-9])", re.IGNORECASE)
 #: Release files that repeat episodes of the full files (few-shot subsets, per-object pose files).
 DUPLICATE_RE = re.compile(r"(_train\d+)|(_obj\d+_)")
 
@@ -77,7 +74,7 @@ class IgnoredFilesWarning(UserWarning):
     """Files under a dataset directory that its manifest does not list (not read)."""
 
 
-def _sha256(path: str) -> str:
+def _sha256_cached(path: str) -> str:
     st = os.stat(path)
     key = (os.path.realpath(path), st.st_size, st.st_mtime_ns, st.st_ino)
     if key not in _HASHES:
@@ -170,7 +167,7 @@ class DatasetFiles:
         for path, index, ep in tfrecord.iter_episodes(list(paths), select=select, with_location=True, **kwargs):
             if self.manifest is not None:
                 class_id, start, _end = self.shard_ranges[path]
-                expected = cfg.index_of(str(self.dataset), class_id, start + index)
+                expected = index_of(str(self.dataset), class_id, start + index)
                 got = ep.get("episode_index")
                 if got is not None and int(got) >= 0 and int(got) != expected:
                     raise DatasetError(f"{path}: record {index} holds episode {int(got)}, the manifest's range "
@@ -267,7 +264,7 @@ def _resolve_manifest(root: Path, *, verify: bool, allow_incomplete: bool) -> Da
         shard = str(root / name)
         try:
             check_shard(shard, rec, verify=False)  # exists, listed size (a zero-length file fails here)
-            if verify and _sha256(shard) != rec.sha256:
+            if verify and _sha256_cached(shard) != rec.sha256:
                 raise ManifestError(f"{shard}: contents differ from the manifest's sha256 (modified or corrupt)")
         except ManifestError as e:
             raise DatasetError(f"{e}; restore it, or recollect it (delete the file and its manifest entry, "
@@ -311,7 +308,7 @@ def _resolve_release(root: Path, *, verify: bool) -> DatasetFiles:
     for p in paths:
         st = os.stat(p)
         rel = os.path.relpath(p, root)
-        entries.append([rel, st.st_size, _sha256(p)] if verify else [rel, st.st_size, st.st_mtime_ns])
+        entries.append([rel, st.st_size, _sha256_cached(p)] if verify else [rel, st.st_size, st.st_mtime_ns])
     digest = _digest({"kind": "files" if verify else "stat", "files": entries, "test": [os.path.relpath(p, root) for p in test]})
     return DatasetFiles(
         root=root, manifest=None, dataset=None, complete=None, train_paths=tuple(train), test_paths=tuple(test),

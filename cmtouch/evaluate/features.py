@@ -32,7 +32,7 @@ import torch
 from torch import nn
 
 from cmtouch.data.schema import touch_input
-from cmtouch.files import atomic_write_npz
+from cmtouch.files import atomic_write_npz, sha256_file
 from cmtouch.models.touch import TOUCH_INPUT_DIM
 
 POOLINGS: tuple[str, ...] = ("last", "mean", "last+mean")
@@ -160,15 +160,6 @@ def raw_features(inputs: np.ndarray, kind: str = "mean+max") -> np.ndarray:
     return np.concatenate([arr.mean(axis=1), arr.max(axis=1)], axis=1).astype(np.float32)
 
 
-def file_sha256(path: str | os.PathLike[str]) -> str:
-    """Hex sha256 of a file's bytes (streamed)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def data_fingerprint(inputs: np.ndarray, *extra: np.ndarray) -> str:
     """Hex sha256 of the inputs (shape, dtype and bytes), plus optional arrays.
 
@@ -228,7 +219,7 @@ def cached_features(
       ValueError: a cache file whose stored key or row count disagrees (it is
         not silently overwritten: something else wrote it).
     """
-    ckpt_sha = file_sha256(checkpoint)
+    ckpt_sha = sha256_file(checkpoint)
     fp = fingerprint if fingerprint is not None else data_fingerprint(inputs)
     path = cache_path(cache_dir, ckpt_sha, fp, pooling)
     if path.exists():

@@ -10,8 +10,9 @@ update leaves one; the next run rewrites it, byte-identical).
 Layout of the JSON (keys sorted)::
 
     format        "cmtouch-collection/1"
-    identity      fields that decide the bytes (CollectConfig.identity); a
-                  rerun into the directory must match them
+    identity      fields that decide the bytes (collect.config's
+                  CollectConfig.identity); a rerun into the directory must
+                  match them
     env           the environment's configuration (EnvConfig fields)
     versions      python, numpy, mujoco, torch, cmtouch, dm-env, and the
                   machine: architecture, CPU model, SIMD flags (first run)
@@ -31,7 +32,6 @@ Layout of the JSON (keys sorted)::
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import importlib.metadata
 import json
 import os
@@ -40,9 +40,9 @@ import re
 from collections.abc import Mapping
 from typing import Any
 
-from cmtouch.collect import config as cfg
+from cmtouch.data import layout
 from cmtouch.data.objects import NUM_CLASSES, NUM_POSES
-from cmtouch.files import atomic_write_text
+from cmtouch.files import atomic_write_text, sha256_file
 
 MANIFEST_NAME = "manifest.json"
 FORMAT = "cmtouch-collection/1"
@@ -54,11 +54,9 @@ __all__ = [
     "Manifest",
     "ManifestError",
     "ShardRecord",
-    "atomic_write_text",
     "check_shard",
     "machine_info",
     "package_versions",
-    "sha256_file",
 ]
 
 
@@ -121,15 +119,6 @@ def package_versions() -> dict[str, str | None]:
     return out
 
 
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    """Hex sha256 of a file, streamed."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def check_shard(path: str | os.PathLike[str], record: ShardRecord, verify: bool = True) -> None:
     """Checks one listed shard against its manifest entry.
 
@@ -159,7 +148,7 @@ class ShardRecord:
     """One committed shard.
 
     Attributes:
-      name: file name (see ``config.shard_name``).
+      name: file name (see ``cmtouch.data.layout.shard_name``).
       class_id: the class of every episode in it.
       start: first sequence index ``k``.
       end: one past the last ``k``.
@@ -260,7 +249,7 @@ class Manifest:
     def episode_indices(self, class_id: int | None = None) -> list[int]:
         """Sorted global ids of the episodes on disk (optionally of one class)."""
         out = [
-            cfg.index_of(self.dataset, s.class_id, k)
+            layout.index_of(self.dataset, s.class_id, k)
             for s in self.shards.values()
             if class_id is None or s.class_id == class_id
             for k in range(s.start, s.end)
@@ -270,12 +259,12 @@ class Manifest:
     def held_out_ids(self) -> frozenset[int]:
         """Global ids of every held-out (test) episode on disk: ``k < test_per_class`` of each class."""
         tpc = int(self.identity["test_per_class"])
-        return frozenset(cfg.index_of(self.dataset, s.class_id, k) for s in self.shards.values()
+        return frozenset(layout.index_of(self.dataset, s.class_id, k) for s in self.shards.values()
                          for k in range(s.start, min(s.end, tpc)))
 
     def test_split(self) -> dict[int, list[int]]:
         """Class id → its held-out episode ids (classes on disk only)."""
-        return cfg.held_out_indices(self.dataset, list(self.counts_per_class()), int(self.identity["test_per_class"]))
+        return layout.held_out_indices(self.dataset, list(self.counts_per_class()), int(self.identity["test_per_class"]))
 
     def instability(self) -> dict[str, Any]:
         """Counts of diverged simulations and the episodes retried because of them."""
@@ -315,15 +304,15 @@ class Manifest:
             "policy": self.identity["policy"],
             "seeds": {
                 "root": self.identity["seed"],
-                "dataset_code": cfg.DATASET_CODES[dataset],
+                "dataset_code": layout.DATASET_CODES[dataset],
                 "derivation": "SeedSequence(root, spawn_key=(dataset_code, episode_index, attempt))"
                 ".generate_state(2, uint64) -> (environment seed, policy seed); attempt 0 unless retried",
             },
             "layout": {
-                "version": cfg.LAYOUT_VERSION,
+                "version": layout.LAYOUT_VERSION,
                 "num_classes": NUM_CLASSES[dataset],
                 "episode_index": "k * num_classes + class_id (k = the episode's sequence index in its class)",
-                "pose": f"({cfg.POSE_STRIDE} * k) mod {NUM_POSES}, repetition k // {NUM_POSES}"
+                "pose": f"({layout.POSE_STRIDE} * k) mod {NUM_POSES}, repetition k // {NUM_POSES}"
                 if dataset == "ycb" else "-1 (props)",
                 "shard": "one class, k in [start, end), in k order; blocks of shard_size",
             },
@@ -367,7 +356,7 @@ class Manifest:
         try:
             shards = {n: ShardRecord.from_json(s) for n, s in d["shards"].items()}
             for n, s in shards.items():
-                if n != s.name or cfg.parse_shard_name(n) != (d["identity"]["dataset"], s.class_id, s.start, s.end):
+                if n != s.name or layout.parse_shard_name(n) != (d["identity"]["dataset"], s.class_id, s.start, s.end):
                     raise ValueError(f"shard entry {n!r} does not match its fields")
             return cls(
                 identity=dict(d["identity"]),
