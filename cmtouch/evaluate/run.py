@@ -26,6 +26,7 @@ Input layout (the assumptions live in ``find_checkpoint`` and ``load_pool``):
 from __future__ import annotations
 
 import copy
+import dataclasses
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -40,6 +41,8 @@ from cmtouch.evaluate.fewshot import FewShotConfig, random_encoder_features
 from cmtouch.pretrain_plan import run_dir
 
 if TYPE_CHECKING:
+    import pandas as pd
+
     from cmtouch.models.touch import Normalizer
 
 BASELINES: tuple[str, ...] = ("raw", "scratch", "random")
@@ -314,8 +317,6 @@ def run_experiment(
     Returns:
       ``(results DataFrame, pose confusions dict)``.
     """
-    import dataclasses as _dc
-
     import pandas as pd
 
     from cmtouch.evaluate import feature_choice
@@ -326,18 +327,6 @@ def run_experiment(
     datasets = list(datasets or ex.DATASETS)
     names = list(methods)
     objectives = [n for n in names if n not in BASELINES]
-
-    def ckpt_for(dataset: str, subset: str, seed: int, step: int | None = pretrain_steps) -> Callable[[str], Path]:
-        return lambda obj: find_checkpoint(checkpoints, obj, dataset, subset, step, seed)
-
-    def random_ckpt(dataset: str, subset: str, seed: int) -> Path | None:
-        for obj in objectives:
-            try:
-                return find_checkpoint(checkpoints, obj, dataset, subset, 0, seed)
-            except FileNotFoundError:
-                continue
-        return None
-
     loaded: dict[str, ex.EpisodePool] = {}
 
     def pool_of(dataset: str) -> ex.EpisodePool:  # each dataset is read (and verified) once per call
@@ -347,62 +336,37 @@ def run_experiment(
 
     if config.pooling == "auto":
         if experiment == "within":
-            headline = _choose_headline(pool_of, datasets, objectives, ckpt_for, cache, shots, seeds, config,
-                                        root_seed, out)
+            headline = _choose_headline(pool_of, datasets, objectives, checkpoints, pretrain_steps, cache, shots, seeds,
+                                        config, root_seed, out)
         else:
             headline = feature_choice.read_choice(out)
-        config = _dc.replace(config, pooling=headline)
+        config = dataclasses.replace(config, pooling=headline)
     poolings = [config.pooling] + ([p for p in POOLINGS if p != config.pooling] if feature_variants else [])
     run_kw = dict(shots=shots, seeds=seeds, config=config, root_seed=root_seed, progress=progress)
-
-    def methods_for(pool: ex.EpisodePool, dataset: str, subset: str, seed: int, use: list[str],
-                    source_inputs: Callable[[], np.ndarray]) -> dict[str, ex.Method]:
-        ck = ckpt_for(dataset, subset, seed) if objectives else None
-        norm = source_normalizer(ck, objectives, None if objectives else source_inputs())
-        # Feature variants on the first pretraining seed only (the headline runs on every seed).
-        seed_poolings = poolings if seed == pretrain_seeds[0] else poolings[:1]
-        return build_methods(use, pool, ck, cache_dir=cache, poolings=seed_poolings, device=config.device,
-                             root_seed=root_seed, finetune=finetune, probes=probes, normalizer=norm,
-                             random_checkpoint=random_ckpt(dataset, subset, seed) if "random" in use else None,
-                             scratch_poolings=seed_poolings if scratch_variants else None)
+    source = _MethodSource(checkpoints, tuple(objectives), pretrain_steps, pretrain_seeds[0], cache, tuple(poolings),
+                           config.device, root_seed, finetune, probes, scratch_variants)
+    methods_for = source.methods
 
     def over_seeds(run_one: Callable[[int, list[str]], pd.DataFrame]) -> pd.DataFrame:
-        frames = []
-        for i, seed in enumerate(pretrain_seeds):
-            use = names if i == 0 else [n for n in names if n not in BASELINES_WITHOUT_PRETRAINING]
-            if use:
-                frames.append(run_one(seed, use).assign(pretrain_seed=seed))
-        first = frames[0]
-        fixed = first[first["method"].map(_family).isin(BASELINES_WITHOUT_PRETRAINING)]
-        frames += [fixed.assign(pretrain_seed=seed) for seed in pretrain_seeds[1:]]
-        return pd.concat(frames, ignore_index=True)
-
-    def train_rows(pool: ex.EpisodePool, classes: Sequence[int] | None = None) -> Callable[[], np.ndarray]:
-        def rows() -> np.ndarray:
-            keep = ~np.asarray(pool.is_test)
-            if classes is not None:
-                keep &= np.isin(np.asarray(pool.object_id), list(classes))
-            assert pool.inputs is not None
-            return pool.inputs[keep]
-        return rows
+        return _over_seeds(run_one, names, pretrain_seeds)
 
     frames, confusions = [], {}
     if experiment == "within":
         for ds in datasets:
             pool = pool_of(ds)
             frames.append(over_seeds(lambda seed, use: ex.run_within(
-                pool, methods_for(pool, ds, "all", seed, use, train_rows(pool)), **run_kw)))
+                pool, methods_for(pool, ds, "all", seed, use, _train_rows(pool)), **run_kw)))
     elif experiment == "unseen":
         for ds in datasets:
             pool = load_pool(data, ds)
             frames.append(over_seeds(lambda seed, use: ex.run_unseen(pool, {
-                src: methods_for(pool, ds, src, seed, use, train_rows(pool, OBJECT_SETS[ds][src]))
+                src: methods_for(pool, ds, src, seed, use, _train_rows(pool, OBJECT_SETS[ds][src]))
                 for src in ("set1", "set2")}, **run_kw)))
     elif experiment == "cross":
         for src in datasets:
             tgt = "ycb" if src == "props" else "props"
             pool = load_pool(data, tgt)
-            source_rows = lambda src=src: train_rows(load_pool(data, src))()  # noqa: E731 (only without checkpoints)
+            source_rows = lambda src=src: _train_rows(load_pool(data, src))()  # noqa: E731 (only without checkpoints)
             frames.append(over_seeds(lambda seed, use: ex.run_cross(
                 src, pool, methods_for(pool, src, "all", seed, use, source_rows), **run_kw)))
     elif experiment == "pose":
@@ -410,7 +374,7 @@ def run_experiment(
 
         def pose_one(seed: int, use: list[str]) -> pd.DataFrame:
             conf = confusions if seed == pretrain_seeds[0] else None
-            return ex.run_pose(pool, methods_for(pool, "ycb", "all", seed, use, train_rows(pool)),
+            return ex.run_pose(pool, methods_for(pool, "ycb", "all", seed, use, _train_rows(pool)),
                                confusions=conf, **run_kw)
 
         frames.append(over_seeds(pose_one))
@@ -423,7 +387,85 @@ def run_experiment(
     return results, confusions
 
 
-def _choose_headline(pool_of, datasets, objectives, ckpt_for, cache, shots, seeds, config, root_seed, out) -> str:
+def _checkpoints_of(root: Path | None, dataset: str, subset: str, seed: int,
+                    step: int | None) -> Callable[[str], Path]:
+    """Objective → its checkpoint of (dataset, subset, pretraining seed) at ``step`` (None: the final one)."""
+    return lambda objective: find_checkpoint(root, objective, dataset, subset, step, seed)
+
+
+def _untrained_checkpoint(root: Path | None, objectives: Sequence[str], dataset: str, subset: str,
+                          seed: int) -> Path | None:
+    """The step-0 checkpoint of the first objective that kept one: the init every objective started from."""
+    for objective in objectives:
+        try:
+            return find_checkpoint(root, objective, dataset, subset, 0, seed)
+        except FileNotFoundError:
+            continue
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class _MethodSource:
+    """How one ``run_experiment`` call builds its methods for a (target pool, pretraining set, seed)."""
+
+    checkpoints: Path | None
+    objectives: tuple[str, ...]
+    pretrain_steps: int | None
+    first_seed: int  # the pretraining seed that also gets the feature variants
+    cache: Path
+    poolings: tuple[str, ...]  # the headline first
+    device: str
+    root_seed: int
+    finetune: bool
+    probes: bool
+    scratch_variants: bool
+
+    def methods(self, pool: ex.EpisodePool, dataset: str, subset: str, seed: int, use: list[str],
+                source_inputs: Callable[[], np.ndarray]) -> dict[str, ex.Method]:
+        """``build_methods`` for ``use`` on ``pool``, pretrained on (dataset, subset) with ``seed``.
+
+        ``source_inputs`` gives the source set's training inputs, read only when
+        there is no checkpoint to take the input normaliser from.
+        """
+        ck = _checkpoints_of(self.checkpoints, dataset, subset, seed, self.pretrain_steps) if self.objectives else None
+        norm = source_normalizer(ck, self.objectives, None if self.objectives else source_inputs())
+        # Feature variants on the first pretraining seed only (the headline runs on every seed).
+        seed_poolings = list(self.poolings if seed == self.first_seed else self.poolings[:1])
+        random_ckpt = _untrained_checkpoint(self.checkpoints, self.objectives, dataset, subset, seed) if "random" in use else None
+        return build_methods(use, pool, ck, cache_dir=self.cache, poolings=seed_poolings, device=self.device,
+                             root_seed=self.root_seed, finetune=self.finetune, probes=self.probes, normalizer=norm,
+                             random_checkpoint=random_ckpt, scratch_poolings=seed_poolings if self.scratch_variants else None)
+
+
+def _over_seeds(run_one: Callable[[int, list[str]], pd.DataFrame], names: Sequence[str],
+                pretrain_seeds: Sequence[int]) -> pd.DataFrame:
+    """``run_one(seed, methods)`` on every pretraining seed; the baselines that never see one run only on the first."""
+    import pandas as pd
+
+    frames = []
+    for i, seed in enumerate(pretrain_seeds):
+        use = list(names) if i == 0 else [n for n in names if n not in BASELINES_WITHOUT_PRETRAINING]
+        if use:
+            frames.append(run_one(seed, use).assign(pretrain_seed=seed))
+    first = frames[0]
+    fixed = first[first["method"].map(_family).isin(BASELINES_WITHOUT_PRETRAINING)]
+    frames += [fixed.assign(pretrain_seed=seed) for seed in pretrain_seeds[1:]]
+    return pd.concat(frames, ignore_index=True)
+
+
+def _train_rows(pool: ex.EpisodePool, classes: Sequence[int] | None = None) -> Callable[[], np.ndarray]:
+    """A reader of ``pool``'s training inputs (of ``classes`` only, if given)."""
+    def rows() -> np.ndarray:
+        keep = ~np.asarray(pool.is_test)
+        if classes is not None:
+            keep &= np.isin(np.asarray(pool.object_id), list(classes))
+        assert pool.inputs is not None
+        return pool.inputs[keep]
+    return rows
+
+
+def _choose_headline(pool_of, datasets, objectives, checkpoints, pretrain_steps, cache, shots, seeds, config, root_seed,
+                     out) -> str:
     """Chooses the headline pooling on validation carves of each dataset's training episodes (never test)."""
     import pandas as pd
 
@@ -436,7 +478,7 @@ def _choose_headline(pool_of, datasets, objectives, ckpt_for, cache, shots, seed
     for ds in datasets:
         pool = pool_of(ds)
         assert pool.inputs is not None
-        ck = ckpt_for(ds, "all", 0)
+        ck = _checkpoints_of(checkpoints, ds, "all", 0, pretrain_steps)
         by_pooling: dict[str, dict[str, np.ndarray]] = {p: {} for p in POOLINGS}
         for obj in objectives:
             path = ck(obj)
@@ -453,6 +495,4 @@ def _choose_headline(pool_of, datasets, objectives, ckpt_for, cache, shots, seed
 
 
 def _replace_pooling(config: FewShotConfig) -> FewShotConfig:
-    import dataclasses as _dc
-
-    return _dc.replace(config, pooling="last")  # frozen features carry their pooling; the config's is unused
+    return dataclasses.replace(config, pooling="last")  # frozen features carry their pooling; the config's is unused
