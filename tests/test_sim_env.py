@@ -75,6 +75,22 @@ def test_rollout_yields_each_step_with_the_action_as_applied():
         np.testing.assert_array_equal(steps[-1].observation[key], transitions[-1][2].observation[key])
 
 
+def test_the_environment_runs_on_dm_control():
+    from dm_control import mujoco as dm_mujoco
+    from dm_control.rl import control
+
+    env = TouchEnv(EnvConfig(objects=(15,), episode_steps=3, render=False), seed=0)
+    assert isinstance(env.task, control.Task)
+    ts = env.reset_to(0)
+    assert isinstance(env.physics, dm_mujoco.Physics) and env.physics.model.nflex == 1  # a soft prop's flexcomp
+    np.testing.assert_array_equal(env.physics.named.data.qpos["robot0:FFJ3"], env.physics.data.qpos[2])
+    assert env.physics.legacy_step is False  # plain mj_step, as the collected data were stepped
+    steps = [ts] + [env.step(np.full(20, 0.5)) for _ in range(3)]
+    assert [s.step_type for s in steps] == [dm_env.StepType.FIRST, dm_env.StepType.MID, dm_env.StepType.MID,
+                                            dm_env.StepType.LAST]
+    assert steps[-1].discount == 1.0 and env.step_count == 3
+
+
 def test_reward_counts_fingertips_in_contact():
     env = TouchEnv(EnvConfig(objects=(22,), episode_steps=40, render=False), seed=0)
     steps = run_episode(env, _grasp, seed=1)
@@ -86,13 +102,13 @@ def test_reward_counts_fingertips_in_contact():
 
 def test_velocity_commands_are_tracked_in_free_space():
     phys = HandPhysics(build_scene(None))
-    phys.reset(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+    phys.reset_with_object(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
     lo, hi = phys.ctrl_range.T
     mid = (lo + hi) / 2
     for _ in range(60):  # move to mid-range, away from joint limits
-        phys.step(np.clip((mid - phys.target) * 1.5, -2, 2))
+        phys.step_velocity(np.clip((mid - phys.target) * 1.5, -2, 2))
     for _ in range(30):
-        phys.step(np.zeros(20))
+        phys.step_velocity(np.zeros(20))
     m = phys.model
     qadr = m.jnt_qposadr[m.actuator_trnid[:, 0]]
     dt = m.opt.timestep * 16
@@ -100,7 +116,7 @@ def test_velocity_commands_are_tracked_in_free_space():
     for t in range(90):
         v = 0.5 * np.sin(2 * np.pi * t / 45 + np.arange(20))
         q0 = phys.data.qpos[qadr].copy()
-        phys.step(v)
+        phys.step_velocity(v)
         if t > 15:
             errors.append((phys.data.qpos[qadr] - q0) / dt - v)
             commands.append(v)
@@ -114,7 +130,7 @@ def test_velocity_commands_are_tracked_in_free_space():
 def test_camera_sees_the_object():
     env = TouchEnv(EnvConfig(objects=(10,), episode_steps=1), seed=0)
     with_obj = env.reset_to(0).observation[schema.CAMERA].astype(int)
-    env.physics.reset(np.array([0.0, 0.0, -5.0]), np.array([1.0, 0.0, 0.0, 0.0]))
+    env.physics.reset_with_object(np.array([0.0, 0.0, -5.0]), np.array([1.0, 0.0, 0.0, 0.0]))
     without = env.physics.render(64).astype(int)
     assert np.abs(with_obj - without).mean() > 1.0
     assert (np.abs(with_obj - without).max(-1) > 30).sum() > 20  # pixels of the object

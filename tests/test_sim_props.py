@@ -35,10 +35,10 @@ def test_invalid_shape_and_size():
 def _step_under_random_commands(key, seconds=1.0, seed=0):
     scene = build_scene(key)
     phys = HandPhysics(scene)
-    phys.reset(np.array([0.0, 0.0, -scene.height]), np.array([1.0, 0.0, 0.0, 0.0]))
+    phys.reset_with_object(np.array([0.0, 0.0, -scene.height]), np.array([1.0, 0.0, 0.0, 0.0]))
     rng = np.random.default_rng(seed)
     for _ in range(int(seconds * 30)):
-        assert phys.step(rng.uniform(-2.0, 2.0, size=20)), f"{key}: unstable"
+        assert phys.step_velocity(rng.uniform(-2.0, 2.0, size=20)), f"{key}: unstable"
     assert np.isfinite(phys.data.qpos).all() and np.isfinite(phys.data.qvel).all()
     assert sum(w.number for w in phys.data.warning) == 0
 

@@ -23,14 +23,14 @@ def test_press_reads_normal_and_tangential_force_in_that_fingertip_only():
 def test_no_force_without_contact():
     scene = build_scene("prop:0")
     phys = HandPhysics(scene)
-    phys.reset(np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0, 0.0]))  # object far away
+    phys.reset_with_object(np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0, 0.0]))  # object far away
     rng = np.random.default_rng(0)
     for _ in range(30):
-        phys.step(rng.uniform(-1, 1, size=20))
+        phys.step_velocity(rng.uniform(-1, 1, size=20))
         grid, contacts = phys.touch_grid()
         # Fingers may touch each other (the hand's own contact pairs); the object never.
         assert not contacts.any()
-    phys.reset(np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0, 0.0]))
+    phys.reset_with_object(np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0, 0.0]))
     grid, contacts = phys.touch_grid()
     assert np.all(grid == 0) and not contacts.any()
 

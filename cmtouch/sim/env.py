@@ -1,11 +1,13 @@
 """The touch-exploration environment: a ``dm_env.Environment``.
 
-Structure follows dm_control: :class:`HandPhysics` wraps a compiled scene
-with named accessors (joint positions, touch, camera), :class:`ExplorationTask`
-places the object and computes the reward, and :class:`TouchEnv` ties them
-into the ``dm_env`` interface. (dm_control's own ``Physics`` does not run on
-MuJoCo 4.0.1 — it fails reading ``MjData.warning`` — so this module
-re-implements the small part of it we need.)
+Built on dm_control: :class:`HandPhysics` is its ``Physics`` of a compiled
+scene with named accessors (joint positions, touch, camera),
+:class:`ExplorationTask` its ``Task`` (places the object, applies the
+command, computes reward and observation), and :class:`TouchEnv` runs each
+object's ``control.Environment`` behind one ``dm_env`` interface, drawing
+the object per episode. (``Physics.from_model(spec.compile())`` fails on
+MuJoCo 4.0.1 — it wants dm_control's model wrapper — so :class:`HandPhysics`
+wraps the compiled model itself.)
 
 Control is the paper's: a 20-d action of joint velocities (rad/s) at 30 Hz.
 Each step integrates the action into the position targets of the hand's
@@ -28,6 +30,9 @@ from dataclasses import dataclass, field
 import dm_env
 import mujoco
 import numpy as np
+from dm_control import mujoco as dm_mujoco
+from dm_control.mujoco import wrapper
+from dm_control.rl import control
 from dm_env import specs
 
 from cmtouch.data import schema
@@ -99,17 +104,33 @@ class EnvConfig:
             raise ValueError(f"max_velocity must be > 0, got {self.max_velocity}")
 
 
-class HandPhysics:
-    """A compiled scene plus its state, with named accessors.
+class HandPhysics(dm_mujoco.Physics):
+    """dm_control's ``Physics`` of one compiled scene, with the hand's named accessors.
+
+    dm_control steps, resets and indexes the model (``physics.named``);
+    this class adds what the task reads (joint positions, touch, camera,
+    the object's pose) and the velocity servo: a command is integrated
+    into the position targets of the hand's servos, clipped to their ranges.
+
+    Two choices keep the trajectories of the environment this replaced bit
+    for bit (benchmarks/dm_control_physics.py measures them): physics steps
+    are plain ``mj_step`` (``legacy_step = False``; dm_control's legacy step
+    runs ``mj_step2`` then ``mj_step1``), and :meth:`after_reset` runs
+    ``mj_forward`` with the actuators on, so touch forces at a reset with
+    contact are those of the servos holding the hand. Images come from
+    MuJoCo's own ``Renderer`` (:meth:`render`), which is faster.
 
     Args:
       scene: the compiled :class:`~cmtouch.sim.scene.Scene`.
     """
 
+    legacy_step = False
+
     def __init__(self, scene: Scene):
         self.scene = scene
-        self.model = scene.model
-        self.data = mujoco.MjData(self.model)
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self.stable = True
+        super().__init__(wrapper.MjData(wrapper.MjModel(scene.model)))
         m = self.model
         hand_joints = [j for j in range(m.njnt) if m.joint(j).name.startswith("robot0:")]
         if len(hand_joints) != NUM_JOINTS or m.nu != NUM_ACTUATORS:
@@ -120,22 +141,69 @@ class HandPhysics:
         self.actuator_names = [m.actuator(a).name for a in range(m.nu)]
         self._act_qadr = m.jnt_qposadr[m.actuator_trnid[:, 0]]
         self.ctrl_range = m.actuator_ctrlrange.copy()
-        self.touch = TouchSensor(m, scene.object_geoms, scene.object_flexes)
+        self.touch = TouchSensor(scene.model, scene.object_geoms, scene.object_flexes)
         self._object_body = m.body(OBJECT_BODY).id
-        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self.target = np.zeros(m.nu)
 
-    # -- state -------------------------------------------------------------
-    def reset(self, object_pos: np.ndarray, object_quat: np.ndarray) -> None:
-        """Resets the state and places the object's frame."""
-        mujoco.mj_resetData(self.model, self.data)
-        self.model.body_pos[self._object_body] = object_pos
-        self.model.body_quat[self._object_body] = object_quat
-        mujoco.mj_forward(self.model, self.data)
+    # -- dm_control hooks ---------------------------------------------------
+    def after_reset(self) -> None:
+        """``mj_forward`` with the actuators on (dm_control's turns them off)."""
+        self.forward()
+
+    def step(self, nstep: int = 1) -> None:
+        """Advances ``nstep`` physics steps; records in :attr:`stable` whether they stayed stable.
+
+        Stable means no MuJoCo warning fired and the state is finite.
+        dm_control raises ``PhysicsError`` on a warning; here the task decides
+        (raise or flag, ``EnvConfig.on_instability``).
+        """
+        before = self._warning_count()
+        try:
+            super().step(nstep)
+        except control.PhysicsError:
+            pass  # the warning count below records it
+        d = self.data
+        finite = np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
+        self.stable = bool(finite and self._warning_count() == before)
+
+    def _warning_count(self) -> int:
+        return int(self.data.warning.number.sum())
+
+    # -- the object and the servos -----------------------------------------
+    def set_object_frame(self, position: np.ndarray, quat: np.ndarray | None = None) -> None:
+        """Moves (and turns) the object's frame in the model (inside ``reset_context``, or :meth:`forward` next)."""
+        self.model.body_pos[self._object_body] = position
+        if quat is not None:
+            self.model.body_quat[self._object_body] = quat
+
+    def place_object(self, position: np.ndarray) -> None:
+        """Moves the object's frame (keeping its orientation) and recomputes the state."""
+        self.set_object_frame(position)
+        self.forward()
+
+    def hold_servos(self) -> None:
+        """Sets the servo targets to the current joint angles (clipped to their ranges)."""
         self.target = np.clip(self.data.qpos[self._act_qadr], *self.ctrl_range.T)
 
-    def step(self, velocity: np.ndarray, substeps: int = SUBSTEPS) -> bool:
-        """Integrates a joint-velocity command for one control period.
+    def command_velocity(self, velocity: np.ndarray, substeps: int = SUBSTEPS) -> None:
+        """Integrates a joint-velocity command over one control period into the servo targets.
+
+        Args:
+          velocity: [20] actuator-joint velocities (rad/s).
+          substeps: physics steps per control step.
+        """
+        dt = self.model.opt.timestep * substeps
+        self.target = np.clip(self.target + velocity * dt, *self.ctrl_range.T)
+        self.set_control(self.target)
+
+    def reset_with_object(self, object_pos: np.ndarray, object_quat: np.ndarray) -> None:
+        """Resets the state with the object's frame placed, the servos holding the initial pose."""
+        with self.reset_context():
+            self.set_object_frame(object_pos, object_quat)
+            self.hold_servos()
+
+    def step_velocity(self, velocity: np.ndarray, substeps: int = SUBSTEPS) -> bool:
+        """Runs one control period of a joint-velocity command (without a task).
 
         Args:
           velocity: [20] actuator-joint velocities (rad/s).
@@ -144,17 +212,9 @@ class HandPhysics:
         Returns:
           True if the simulation stayed stable.
         """
-        dt = self.model.opt.timestep * substeps
-        self.target = np.clip(self.target + velocity * dt, *self.ctrl_range.T)
-        self.data.ctrl[:] = self.target
-        before = self._warning_count()
-        for _ in range(substeps):
-            mujoco.mj_step(self.model, self.data)
-        finite = np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all()
-        return bool(finite and self._warning_count() == before)
-
-    def _warning_count(self) -> int:
-        return int(self.data.warning.number.sum())
+        self.command_velocity(velocity, substeps)
+        self.step(substeps)
+        return self.stable
 
     # -- named accessors ---------------------------------------------------
     def joint_positions(self) -> np.ndarray:
@@ -172,28 +232,28 @@ class HandPhysics:
 
     def touch_grid(self) -> tuple[np.ndarray, np.ndarray]:
         """(float32 [5,4,4,3] taxel forces, bool [5] object contact flags)."""
-        return self.touch.read(self.data)
+        return self.touch.read(self.data.ptr)
 
     def render(self, height: int = IMAGE_SIZE, width: int | None = None, camera: str = CAMERA) -> np.ndarray:
-        """Renders a camera image (uint8 [H, W, 3]); renderers are cached per size."""
+        """Renders a camera image (uint8 [H, W, 3]) with MuJoCo's ``Renderer`` (cached per size).
+
+        Not dm_control's ``Physics.render``: the same pixels, but slower
+        (benchmarks/dm_control_physics.py).
+        """
         width = width or height
         key = (height, width)
         if key not in self._renderers:
-            self._renderers[key] = mujoco.Renderer(self.model, height, width)
+            self._renderers[key] = mujoco.Renderer(self.model.ptr, height, width)
         renderer = self._renderers[key]
-        renderer.update_scene(self.data, camera=camera)
+        renderer.update_scene(self.data.ptr, camera=camera)
         return renderer.render().copy()
-
-    def place_object(self, position: np.ndarray) -> None:
-        """Moves the object's frame (keeping its orientation) and recomputes the state."""
-        self.model.body_pos[self._object_body] = position
-        mujoco.mj_forward(self.model, self.data)
 
     def object_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """World position and quaternion of the object's frame."""
         return self.data.xpos[self._object_body].copy(), self.data.xquat[self._object_body].copy()
 
     def close(self) -> None:
+        """Releases the renderers."""
         for r in self._renderers.values():
             r.close()
         self._renderers.clear()
@@ -216,8 +276,11 @@ class EpisodeSpec:
     quat: np.ndarray = field(repr=False)
 
 
-class ExplorationTask:
-    """Places the object for an episode and scores touch.
+class ExplorationTask(control.Task):
+    """dm_control's ``Task`` of the study: places the episode's object, applies velocity commands, scores touch.
+
+    :meth:`sample` draws what an episode presents; :class:`TouchEnv` sets it
+    as :attr:`episode` before dm_control resets the physics.
 
     Args:
       config: the environment configuration.
@@ -225,6 +288,10 @@ class ExplorationTask:
 
     def __init__(self, config: EnvConfig):
         self.config = config
+        self.episode: EpisodeSpec | None = None
+        self.steps = 0  # control steps taken in the episode
+        self._unstable = False
+        self._reading: tuple[np.ndarray, np.ndarray] | None = None
         if config.dataset == "props":
             ids = config.objects if config.objects is not None else range(props_lib.NUM_PROPS)
             self.object_ids = [props_lib.prop(int(i)).class_id for i in ids]
@@ -272,9 +339,96 @@ class ExplorationTask:
         """The paper's reward: the number of fingertips touching the object."""
         return float(np.count_nonzero(contacts))
 
+    # -- control.Task ------------------------------------------------------
+    def initialize_episode(self, physics: HandPhysics) -> None:
+        """Places the object of :attr:`episode` (inside dm_control's ``reset_context``)."""
+        if self.episode is None:
+            raise RuntimeError("ExplorationTask: no episode drawn (TouchEnv.reset_to sets one)")
+        physics.set_object_frame(self.episode.position, self.episode.quat)
+        physics.hold_servos()
+        self.steps, self._unstable, self._reading = 0, False, None
+
+    def before_step(self, action: np.ndarray, physics: HandPhysics) -> None:
+        """Checks the velocity command, clips it to ±``max_velocity`` and sets the servo targets."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (NUM_ACTUATORS,):
+            raise ValueError(f"action must have shape ({NUM_ACTUATORS},), got {action.shape}")
+        if not np.isfinite(action).all():
+            raise ValueError("action contains NaN or Inf")
+        bound = self.config.max_velocity
+        physics.command_velocity(np.clip(action, -bound, bound))
+
+    def after_step(self, physics: HandPhysics) -> None:
+        """Counts the step, handles an instability, reads the touch sensors."""
+        self.steps += 1
+        self._unstable = not physics.stable
+        if self._unstable and self.config.on_instability == "raise":
+            ep = self.episode
+            raise SimulationUnstableError(
+                f"simulation unstable at step {self.steps} (object {ep.object_id}, pose {ep.pose_id}): "
+                "NaN/Inf state or MuJoCo warning"
+            )
+        self._reading = physics.touch_grid()
+
+    def get_reward(self, physics: HandPhysics) -> float:
+        return self.reward(self._touch(physics)[1])
+
+    def get_termination(self, physics: HandPhysics) -> float | None:
+        """0 (termination) on a flagged instability, 1 (truncation) after ``episode_steps``, else None."""
+        if self._unstable:
+            return 0.0
+        return 1.0 if self.steps >= self.config.episode_steps else None
+
+    def get_observation(self, physics: HandPhysics) -> dict[str, np.ndarray]:
+        assert self.episode is not None
+        grid, contacts = self._touch(physics)
+        obs = {
+            schema.JOINTS_POS: physics.joint_positions(),
+            schema.JOINTS_VEL: physics.joint_velocities(),
+            schema.SPATIAL_TOUCH: reduce_grid(grid),
+            schema.SPATIAL_TOUCH_GRID: grid,
+            schema.OBJECT_ID: np.int32(self.episode.object_id),
+            schema.ORIENTATION_ID: np.int32(self.episode.pose_id),
+            schema.CONTACTS: contacts,
+            "unstable": np.bool_(self._unstable),
+        }
+        if self.config.render:
+            obs[schema.CAMERA] = physics.render(self.config.image_size)
+        return obs
+
+    def observation_spec(self, physics: HandPhysics | None = None) -> dict[str, specs.Array]:
+        cfg = self.config
+        out = {
+            schema.JOINTS_POS: specs.Array((NUM_JOINTS,), np.float32, schema.JOINTS_POS),
+            schema.JOINTS_VEL: specs.Array((NUM_JOINTS,), np.float32, schema.JOINTS_VEL),
+            schema.SPATIAL_TOUCH: specs.Array((NUM_FINGERS * CHANNELS,), np.float32, schema.SPATIAL_TOUCH),
+            schema.SPATIAL_TOUCH_GRID: specs.Array((NUM_FINGERS, GRID, GRID, CHANNELS), np.float32,
+                                                   schema.SPATIAL_TOUCH_GRID),
+            schema.OBJECT_ID: specs.Array((), np.int32, schema.OBJECT_ID),
+            schema.ORIENTATION_ID: specs.Array((), np.int32, schema.ORIENTATION_ID),
+            schema.CONTACTS: specs.Array((NUM_FINGERS,), bool, schema.CONTACTS),
+            "unstable": specs.Array((), bool, "unstable"),
+        }
+        if cfg.render:
+            out[schema.CAMERA] = specs.Array((cfg.image_size, cfg.image_size, 3), np.uint8, schema.CAMERA)
+        return out
+
+    def action_spec(self, physics: HandPhysics | None = None) -> specs.BoundedArray:
+        v = self.config.max_velocity
+        return specs.BoundedArray((NUM_ACTUATORS,), np.float64, -v, v, "joint_velocity")
+
+    def _touch(self, physics: HandPhysics) -> tuple[np.ndarray, np.ndarray]:
+        # after_step reads the sensors once for the reward and the observation; at a reset, read here.
+        return self._reading if self._reading is not None else physics.touch_grid()
+
 
 class TouchEnv(dm_env.Environment):
     """The blind-exploration environment of the study.
+
+    Each object compiles to its own model, so each gets its own dm_control
+    ``control.Environment`` (a :class:`HandPhysics` and the shared
+    :class:`ExplorationTask`), built when first drawn; an episode runs in
+    the one of its object.
 
     Args:
       config: an :class:`EnvConfig`.
@@ -285,10 +439,8 @@ class TouchEnv(dm_env.Environment):
         self.config = config
         self.task = ExplorationTask(config)
         self._rng = np.random.default_rng(seed)
-        self._physics_cache: dict[str, HandPhysics] = {}
-        self.physics: HandPhysics | None = None
-        self.episode: EpisodeSpec | None = None
-        self._t = 0
+        self._environments: dict[str, control.Environment] = {}
+        self._environment: control.Environment | None = None
         self._done = True
 
     # -- dm_env interface --------------------------------------------------
@@ -310,93 +462,58 @@ class TouchEnv(dm_env.Environment):
         rng = np.random.default_rng(seed)
         if object_id is not None and self.config.dataset == "ycb":
             object_id = ycb_object_id(object_id)
-        self.episode = self.task.sample(rng, None if object_id is None else int(object_id), pose_id)
-        self.physics = self._physics_for(self.episode.object_id)
-        self.physics.reset(self.episode.position, self.episode.quat)
-        self._t, self._done = 0, False
-        return dm_env.restart(self._observation(unstable=False))
+        self.task.episode = self.task.sample(rng, None if object_id is None else int(object_id), pose_id)
+        self._environment = self._environment_for(self.task.episode.object_id)
+        self._done = False
+        return self._environment.reset()
 
     def step(self, action: np.ndarray) -> dm_env.TimeStep:
-        """Applies one velocity command for 1/30 s."""
-        if self._done or self.physics is None:
+        """Applies one velocity command for 1/30 s (after the last step: starts a new episode)."""
+        if self._done or self._environment is None:
             return self.reset()
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != (NUM_ACTUATORS,):
-            raise ValueError(f"action must have shape ({NUM_ACTUATORS},), got {action.shape}")
-        if not np.isfinite(action).all():
-            raise ValueError("action contains NaN or Inf")
-        action = np.clip(action, -self.config.max_velocity, self.config.max_velocity)
-        stable = self.physics.step(action)
-        self._t += 1
-        if not stable and self.config.on_instability == "raise":
-            ep = self.episode
+        try:
+            timestep = self._environment.step(action)
+        except SimulationUnstableError:
             self._done = True
-            raise SimulationUnstableError(
-                f"simulation unstable at step {self._t} (object {ep.object_id}, pose {ep.pose_id}): "
-                "NaN/Inf state or MuJoCo warning"
-            )
-        obs = self._observation(unstable=not stable)
-        reward = self.task.reward(obs[schema.CONTACTS])
-        if not stable or self._t >= self.config.episode_steps:
-            self._done = True
-            return dm_env.termination(reward, obs) if not stable else dm_env.truncation(reward, obs)
-        return dm_env.transition(reward, obs)
+            raise
+        self._done = timestep.last()
+        return timestep
 
     def observation_spec(self) -> dict[str, specs.Array]:
-        cfg = self.config
-        out = {
-            schema.JOINTS_POS: specs.Array((NUM_JOINTS,), np.float32, schema.JOINTS_POS),
-            schema.JOINTS_VEL: specs.Array((NUM_JOINTS,), np.float32, schema.JOINTS_VEL),
-            schema.SPATIAL_TOUCH: specs.Array((NUM_FINGERS * CHANNELS,), np.float32, schema.SPATIAL_TOUCH),
-            schema.SPATIAL_TOUCH_GRID: specs.Array((NUM_FINGERS, GRID, GRID, CHANNELS), np.float32,
-                                                   schema.SPATIAL_TOUCH_GRID),
-            schema.OBJECT_ID: specs.Array((), np.int32, schema.OBJECT_ID),
-            schema.ORIENTATION_ID: specs.Array((), np.int32, schema.ORIENTATION_ID),
-            schema.CONTACTS: specs.Array((NUM_FINGERS,), bool, schema.CONTACTS),
-            "unstable": specs.Array((), bool, "unstable"),
-        }
-        if cfg.render:
-            out[schema.CAMERA] = specs.Array((cfg.image_size, cfg.image_size, 3), np.uint8, schema.CAMERA)
-        return out
+        return self.task.observation_spec()
 
     def action_spec(self) -> specs.BoundedArray:
-        v = self.config.max_velocity
-        return specs.BoundedArray((NUM_ACTUATORS,), np.float64, -v, v, "joint_velocity")
+        return self.task.action_spec()
 
     def close(self) -> None:
-        for p in self._physics_cache.values():
-            p.close()
-        self._physics_cache.clear()
+        for environment in self._environments.values():
+            environment.physics.close()
+        self._environments.clear()
+        self._environment = None
 
     # -- helpers -------------------------------------------------------------
     @property
+    def physics(self) -> HandPhysics | None:
+        """The current episode's physics (None before the first reset)."""
+        return None if self._environment is None else self._environment.physics
+
+    @property
+    def episode(self) -> EpisodeSpec | None:
+        """What the current episode presents."""
+        return self.task.episode
+
+    @property
     def step_count(self) -> int:
         """Control steps taken in the current episode."""
-        return self._t
+        return self.task.steps
 
-    def _physics_for(self, object_id: int) -> HandPhysics:
+    def _environment_for(self, object_id: int) -> control.Environment:
         key = object_key(self.config.dataset, object_id)
-        if key not in self._physics_cache:
-            self._physics_cache[key] = HandPhysics(build_scene(key))
-        return self._physics_cache[key]
-
-    def _observation(self, unstable: bool) -> dict[str, np.ndarray]:
-        p = self.physics
-        assert p is not None and self.episode is not None
-        grid, contacts = p.touch_grid()
-        obs = {
-            schema.JOINTS_POS: p.joint_positions(),
-            schema.JOINTS_VEL: p.joint_velocities(),
-            schema.SPATIAL_TOUCH: reduce_grid(grid),
-            schema.SPATIAL_TOUCH_GRID: grid,
-            schema.OBJECT_ID: np.int32(self.episode.object_id),
-            schema.ORIENTATION_ID: np.int32(self.episode.pose_id),
-            schema.CONTACTS: contacts,
-            "unstable": np.bool_(unstable),
-        }
-        if self.config.render:
-            obs[schema.CAMERA] = p.render(self.config.image_size)
-        return obs
+        if key not in self._environments:
+            # The task ends episodes (get_termination), so no time limit here; plain mj_step (legacy_step=False).
+            self._environments[key] = control.Environment(
+                HandPhysics(build_scene(key)), self.task, n_sub_steps=SUBSTEPS, legacy_step=False)
+        return self._environments[key]
 
 
 def rollout(env: TouchEnv, policy: Callable[[dm_env.TimeStep], np.ndarray], seed: int,

@@ -58,9 +58,9 @@ def press_fingertip(key: str, finger: str = "mf", offset: tuple[float, float] = 
     phys = HandPhysics(scene)
     m, d = phys.model, phys.data
     # Start far away to read the free hand's pose, then place the object.
-    phys.reset(np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0, 0.0]))
+    phys.reset_with_object(np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0, 0.0]))
     for _ in range(20):  # let the fingers settle under gravity
-        phys.step(np.zeros(m.nu))
+        phys.step_velocity(np.zeros(m.nu))
     g = m.geom(distal_geom(finger)).id
     centre = d.geom_xpos[g].copy()
     axis = d.geom_xmat[g].reshape(3, 3)[:, 2]  # the capsule's axis (along the finger)
@@ -79,7 +79,7 @@ def press_fingertip(key: str, finger: str = "mf", offset: tuple[float, float] = 
     for t in range(steps):
         v = np.zeros(m.nu)
         v[a] = (knuckle_angle - start) / (steps * 0.5) * 30.0 if t < steps // 2 else 0.0
-        phys.step(v)
+        phys.step_velocity(v)
     grid, contacts = phys.touch_grid()
     mine = [k for k in range(d.ncon) if g in d.contact.geom[k]]
     penetration = max([0.0] + [-float(d.contact.dist[k]) for k in mine])

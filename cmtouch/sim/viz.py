@@ -43,7 +43,7 @@ def render_object(key: str, size: int = 160, pose_id: int | None = None) -> np.n
         quat = ycb.pose_quat(pose)
     else:
         quat = np.array([1.0, 0.0, 0.0, 0.0])
-    phys.reset(np.array([0.0, 0.0, -object_top(dataset, cid, pose)]), quat)
+    phys.reset_with_object(np.array([0.0, 0.0, -object_top(dataset, cid, pose)]), quat)
     image = phys.render(size)
     phys.close()
     return image
