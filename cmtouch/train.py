@@ -7,9 +7,10 @@ paper), evaluate the objective, take an Adam step (paper: B = 16, T = 200,
 
 Determinism and exact resume. Everything random in step ``s`` (which
 episodes, which window, which vision steps, which negative pairs) is drawn
-from generators seeded by ``SeedSequence([seed, stream, rank, s])``, so a
-batch is a pure function of its step number and a run resumed from a
-checkpoint replays exactly the batches the uninterrupted run would have seen.
+from generators seeded by ``SeedSequence([seed, stream, rank, s])`` (the flat
+form of ``cmtouch.seeding``), so a batch is a pure function of its step number
+and a run resumed from a checkpoint replays exactly the batches the
+uninterrupted run would have seen.
 Checkpoints also carry the model, the optimizer state and the global torch /
 numpy / python RNG states, and load with ``torch.load(weights_only=True)``
 (tensors and primitive containers only).
@@ -59,6 +60,7 @@ from cmtouch.models.vision import PAPER_CHANNELS as VISION_CHANNELS
 from cmtouch.models.vision import VisionEncoder
 from cmtouch.objectives.base import LatentBatch, Objective
 from cmtouch.objectives.registry import canonical_name, get_objective, learning_rate
+from cmtouch.seeding import derive_rng, derive_seed
 
 if TYPE_CHECKING:
     from cmtouch.locks import DirectoryLock
@@ -277,7 +279,7 @@ class HostBatch:
 
 
 def _rng(seed: int, stream: int, rank: int, step: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([seed, stream, rank, step]))
+    return derive_rng(seed, stream, rank, step, form="flat")
 
 
 class EpisodeBatches:
@@ -428,7 +430,7 @@ class CrossModalModel(nn.Module):
 
 def _pair_generator(seed: int, rank: int, step: int) -> torch.Generator:
     g = torch.Generator()
-    g.manual_seed(int(np.random.SeedSequence([seed, _STREAM_PAIRS, rank, step]).generate_state(1, np.uint64)[0] >> 1))
+    g.manual_seed(derive_seed(seed, _STREAM_PAIRS, rank, step, bits=64, form="flat") >> 1)
     return g
 
 

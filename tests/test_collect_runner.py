@@ -22,7 +22,7 @@ from cmtouch.collect.runner import (
     CollectError,
     EpisodeWorker,
     collect,
-    episode_seeds,
+    collection_episode_seeds,
     shard_paths,
 )
 from cmtouch.data import layout, schema
@@ -77,10 +77,10 @@ def test_parse_classes_and_config_errors():
 
 
 def test_episode_seeds():
-    a = episode_seeds("props", 0, 10)
-    assert a == episode_seeds("props", 0, 10)
-    assert len({a, episode_seeds("props", 0, 10, 1), episode_seeds("props", 1, 10),
-                episode_seeds("ycb", 0, 10), episode_seeds("props", 0, 11)}) == 5
+    a = collection_episode_seeds("props", 0, 10)
+    assert a == collection_episode_seeds("props", 0, 10)
+    assert len({a, collection_episode_seeds("props", 0, 10, 1), collection_episode_seeds("props", 1, 10),
+                collection_episode_seeds("ycb", 0, 10), collection_episode_seeds("props", 0, 11)}) == 5
 
 
 # -- collection ------------------------------------------------------------------
@@ -115,7 +115,7 @@ def test_episode_contents_follow_spec(reference):
     config = CollectConfig(**TINY)
     env = TouchEnv(make_env_config(config))
     pol = make_policy(m.identity["policy"])
-    env_seed, pol_seed = episode_seeds("props", 0, 0)
+    env_seed, pol_seed = collection_episode_seeds("props", 0, 0)
     ts = env.reset_to(env_seed, 0)
     pol.reset(pol_seed)
     for t in range(8):
@@ -265,7 +265,7 @@ def test_unstable_episodes_are_retried_and_counted(tmp_path):
         for k in range(n):
             i = layout.index_of("props", c, k)
             a = 0
-            while episode_seeds("props", 0, i, a)[1] % 3 == 0:
+            while collection_episode_seeds("props", 0, i, a)[1] % 3 == 0:
                 a += 1
             if a:
                 expected[i] = a + 1

@@ -10,6 +10,7 @@ from torch import nn
 
 from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate.fewshot import FewShotConfig
+from cmtouch.seeding import derive_seed
 
 torch.set_num_threads(1)
 FAST = FewShotConfig(hidden=(32,), lr=3e-3, steps=120, eval_every=20, patience=3, encoder_steps=1,
@@ -78,8 +79,8 @@ def test_same_seeds_give_same_results():
     a = ex.run_within(pool, {"m": feats}, shots=(1, 5), seeds=2, config=FAST, root_seed=3)
     b = ex.run_within(pool, {"m": feats}, shots=(1, 5), seeds=2, config=FAST, root_seed=3)
     pd.testing.assert_frame_equal(a, b)
-    assert ex.derive_seed(3, "subset", "ycb:all", "", 0) == ex.derive_seed(3, "subset", "ycb:all", "", 0)
-    assert ex.derive_seed(3, "subset", "ycb:all", "", 0) != ex.derive_seed(3, "subset", "ycb:all", "", 1)
+    assert derive_seed(3, "subset", "ycb:all", "", "0") == derive_seed(3, "subset", "ycb:all", "", "0")
+    assert derive_seed(3, "subset", "ycb:all", "", "0") != derive_seed(3, "subset", "ycb:all", "", "1")
 
 
 def test_unseen_uses_only_the_other_sets_classes():

@@ -18,7 +18,7 @@ touch classifier need touch + proprioception only):
 
 Episodes are a pure function of (generation config, class, index): the
 environment seed and the policy seed come from
-``SeedSequence([seed, class, index])``.
+``SeedSequence([seed, class, index])`` (:func:`exploration_episode_seeds`).
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ import pandas as pd
 from cmtouch.collect.policies import Policy, make_policy
 from cmtouch.data.schema import CONTACTS, TOUCH_INPUT_KEYS, touch_input
 from cmtouch.files import atomic_write_npz, atomic_write_text
+from cmtouch.seeding import derive_seeds
 from cmtouch.sim.env import EnvConfig, TouchEnv, rollout
 from cmtouch.sim.hand import FINGERS, distal_geom
 
@@ -133,10 +134,15 @@ def coverage(points: np.ndarray, contacts: np.ndarray, radius: float = COVERAGE_
 # Episodes
 # ---------------------------------------------------------------------------
 
-def episode_seeds(seed: int, class_id: int, index: int) -> tuple[int, int]:
-    """(environment seed, policy seed) of one episode."""
-    a, b = np.random.SeedSequence([int(seed), int(class_id), int(index)]).generate_state(2)
-    return int(a), int(b)
+def exploration_episode_seeds(seed: int, class_id: int, index: int) -> tuple[int, int]:
+    """(environment seed, policy seed) of one in-process exploration episode.
+
+    ``SeedSequence([seed, class_id, index])`` (the flat form of
+    :func:`cmtouch.seeding.derive_seeds`), 32-bit: not the collector's
+    stream (:func:`cmtouch.collect.runner.collection_episode_seeds`).
+    """
+    env_seed, policy_seed = derive_seeds(int(seed), int(class_id), int(index), n=2, form="flat")
+    return env_seed, policy_seed
 
 
 def run_policy_episode(env: TouchEnv, policy: Policy, class_id: int, index: int, seed: int,
@@ -156,7 +162,7 @@ def run_policy_episode(env: TouchEnv, policy: Policy, class_id: int, index: int,
       observations o_0..o_{T-1}, SPEC §7), ``contacts`` bool [T, 5], and
       ``points`` [k, 3] when asked.
     """
-    env_seed, pol_seed = episode_seeds(seed, class_id, index)
+    env_seed, pol_seed = exploration_episode_seeds(seed, class_id, index)
     policy.reset(pol_seed)
     seen: dict[str, list[np.ndarray]] = {k: [] for k in TOUCH_INPUT_KEYS}
     contacts, points = [], []

@@ -67,6 +67,7 @@ from cmtouch.data.manifest import (
 )
 from cmtouch.data.tfrecord import RecordWriter, iter_records
 from cmtouch.files import sha256_file
+from cmtouch.seeding import derive_seeds
 
 __all__ = [
     "CollectError",
@@ -74,7 +75,7 @@ __all__ = [
     "EpisodeResult",
     "EpisodeWorker",
     "collect",
-    "episode_seeds",
+    "collection_episode_seeds",
     "make_env_config",
     "read_manifest",
     "shard_paths",
@@ -96,8 +97,11 @@ class CollectError(RuntimeError):
     """The collection cannot proceed (diverging episode, busy directory, …)."""
 
 
-def episode_seeds(dataset: str, seed: int, episode_index: int, attempt: int = 0) -> tuple[int, int]:
-    """The (environment, policy) seeds of one attempt of one episode.
+def collection_episode_seeds(dataset: str, seed: int, episode_index: int, attempt: int = 0) -> tuple[int, int]:
+    """The (environment, policy) seeds of one attempt of one collected episode.
+
+    ``SeedSequence(seed, spawn_key=(dataset code, episode_index, attempt))``
+    (the spawn form of :func:`cmtouch.seeding.derive_seeds`), as the manifest records.
 
     Args:
       dataset: ``"props"`` or ``"ycb"``.
@@ -108,8 +112,8 @@ def episode_seeds(dataset: str, seed: int, episode_index: int, attempt: int = 0)
     Returns:
       Two 64-bit seeds, a pure function of the arguments.
     """
-    ss = np.random.SeedSequence(int(seed), spawn_key=(layout.DATASET_CODES[dataset], int(episode_index), int(attempt)))
-    env_seed, policy_seed = (int(x) for x in ss.generate_state(2, np.uint64))
+    env_seed, policy_seed = derive_seeds(int(seed), layout.DATASET_CODES[dataset], int(episode_index), int(attempt),
+                                         n=2, bits=64)
     return env_seed, policy_seed
 
 
@@ -208,7 +212,7 @@ class EpisodeWorker:
         pose, _ = layout.pose_of(c.dataset, k)
         errors = []
         for attempt in range(c.max_attempts):
-            env_seed, policy_seed = episode_seeds(c.dataset, c.seed, index, attempt)
+            env_seed, policy_seed = collection_episode_seeds(c.dataset, c.seed, index, attempt)
             try:
                 return self._run(class_id, pose, index, env_seed, policy_seed), attempt + 1
             except SimulationUnstableError as e:

@@ -42,6 +42,7 @@ from cmtouch.collect.mpo import (
 )
 from cmtouch.collect.policies import blind_observation
 from cmtouch.files import atomic_write_bytes
+from cmtouch.seeding import derive_rng
 from cmtouch.sim.env import EnvConfig, TouchEnv
 from cmtouch.sim.hand import NUM_ACTUATORS
 
@@ -158,7 +159,7 @@ def _restore(run: _Run, ckpt: Path, seed: int, log) -> None:
     if state.get("batch_rng") is not None:
         _restore_rng(run.batch_rng, state["batch_rng"])
     else:  # checkpoints of older runs: a fresh stream per resume point
-        run.batch_rng = np.random.default_rng([seed + 7, run.episode])
+        run.batch_rng = derive_rng(seed + 7, run.episode, form="flat")
     log(f"resumed from {ckpt}: episode {run.episode}, {run.env_steps} env steps")
 
 

@@ -12,9 +12,10 @@ Decisions (SPEC §7):
 - A "class" is whatever label array is passed: object ids for object
   classification, pose ids of one object for pose estimation (shots per
   pose), or :func:`pose_cell_labels` for (object, pose) cells.
-- Randomness comes from ``numpy.random.SeedSequence(seed, spawn_key=(purpose,
-  class))``: a class's draw does not depend on which other classes exist, and
-  splits and subsets use independent streams.
+- Randomness comes from ``cmtouch.seeding.derive_rng(seed, purpose, class)``
+  (``SeedSequence(seed, spawn_key=(purpose, class))``): a class's draw does
+  not depend on which other classes exist, and splits and subsets use
+  independent streams.
 
 Object sets, class counts and the YCB pose grid are in
 :mod:`cmtouch.data.objects`.
@@ -30,6 +31,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from cmtouch.data.objects import NUM_POSES, NUM_PROPS_CLASSES, NUM_YCB_CLASSES
+from cmtouch.seeding import derive_rng
 
 # --------------------------------------------------------------------------
 # (object, pose) cells.
@@ -65,9 +67,8 @@ DEFAULT_SHOTS: tuple[int, ...] = (1, 3, 5, 10, 25, 50, 100)
 def _class_rng(seed: int, purpose: int, label: int) -> np.random.Generator:
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
-    u = int(label) % (1 << 64)  # spawn_key entries must be non-negative 32-bit words.
-    ss = np.random.SeedSequence(int(seed), spawn_key=(purpose, u & 0xFFFFFFFF, u >> 32))
-    return np.random.default_rng(ss)
+    u = int(label) % (1 << 64)  # a label (even a negative one) enters as two 32-bit words.
+    return derive_rng(int(seed), purpose, u & 0xFFFFFFFF, u >> 32)
 
 
 def _by_class(labels: Sequence[int], episode_ids: Sequence[int] | None) -> dict[int, np.ndarray]:

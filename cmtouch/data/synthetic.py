@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from cmtouch.data import schema
+from cmtouch.seeding import derive_rng
 
 _FINGERTIPS = np.array([[16, 16], [16, 48], [32, 32], [48, 16], [48, 48]], dtype=np.float64)
 
@@ -33,7 +34,7 @@ def synthetic_paired_episodes(
     Args:
       n: number of episodes.
       T: steps per episode.
-      seed: root seed; episode i uses ``SeedSequence([seed, i])`` so the first
+      seed: root seed; episode i uses ``derive_rng(seed, i, form="flat")`` so the first
         episodes do not depend on ``n``.
       num_classes: object ids are ``i % num_classes``.
       image_size: frame side (64 for the real encoders).
@@ -50,7 +51,7 @@ def synthetic_paired_episodes(
     yy, xx = np.mgrid[0:image_size, 0:image_size].astype(np.float64)
     episodes: list[dict[str, np.ndarray | int]] = []
     for i in range(n):
-        rng = np.random.default_rng(np.random.SeedSequence([seed, i]))
+        rng = derive_rng(seed, i, form="flat")
         cls = i % num_classes
         t = np.arange(T, dtype=np.float64)
         freq = rng.uniform(0.03, 0.12, size=2)

@@ -31,7 +31,6 @@ Results are a tidy ``pandas.DataFrame`` with columns ``RESULT_COLUMNS``.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import io
 import os
 import warnings
@@ -47,6 +46,7 @@ from cmtouch.data.objects import OBJECT_SETS, YCB_NAMES
 from cmtouch.evaluate.fewshot import FewShotConfig, fewshot_encoder, fewshot_frozen
 from cmtouch.evaluate.probes import knn, linear_probe
 from cmtouch.files import atomic_write_bytes
+from cmtouch.seeding import derive_seed
 
 SHOTS: tuple[int, ...] = (1, 3, 5, 10, 25, 50, 100)
 EXPERIMENTS: tuple[str, ...] = ("within", "unseen", "cross", "pose")
@@ -139,12 +139,6 @@ class TrainedEncoder:
 
 
 Method = FrozenFeatures | TrainedEncoder | np.ndarray
-
-
-def derive_seed(root_seed: int, *parts: object) -> int:
-    """A 32-bit seed from a root seed and named parts (stable across runs and machines)."""
-    keys = [int.from_bytes(hashlib.sha256(str(p).encode()).digest()[:4], "little") for p in parts]
-    return int(np.random.SeedSequence(entropy=int(root_seed), spawn_key=keys).generate_state(1)[0])
 
 
 def _as_method(name: str, method: Method) -> FrozenFeatures | TrainedEncoder:
@@ -319,7 +313,7 @@ def run_task(
     for seed in seed_list:
         # cmtouch.data.splits draws the nested, class-balanced subsets from the train rows only.
         subsets = (
-            splits.nshot_subsets(labels[rows], feasible, seed=derive_seed(root_seed, "subset", target, object_name, seed),
+            splits.nshot_subsets(labels[rows], feasible, seed=derive_seed(root_seed, "subset", target, object_name, str(seed)),
                                  episode_ids=rows, pool=train_pool)
             if feasible else {}
         )
@@ -330,7 +324,8 @@ def run_task(
                             for name in ms]
                 bar.update(len(ms))
                 continue
-            init_seed = derive_seed(root_seed, "init", target, object_name, seed, k)
+            # The seed and shot count enter as names (hashed text), as they always have.
+            init_seed = derive_seed(root_seed, "init", target, object_name, str(seed), str(k))
             for name, method in ms.items():
                 acc, preds, steps, n_train = _run_one(name, method, pool, task, subsets[k], config, init_seed)
                 records.append(dict(base, method=name, shot=k, seed=seed, accuracy=acc, n_train=n_train, steps=steps,

@@ -22,6 +22,7 @@ import pandas as pd
 
 from cmtouch.evaluate import experiments as ex
 from cmtouch.files import atomic_write_text
+from cmtouch.seeding import derive_seed
 
 VAL_FRACTION = 0.25
 CHOICE_DIR = "feature_choice"
@@ -40,7 +41,7 @@ def validation_pool(pool: ex.EpisodePool, val_fraction: float = VAL_FRACTION, se
     """
     rows = np.flatnonzero(~np.asarray(pool.is_test))
     obj = np.asarray(pool.object_id)[rows]
-    rng = np.random.default_rng(ex.derive_seed(seed, "feature-choice", pool.name))
+    rng = np.random.default_rng(derive_seed(seed, "feature-choice", pool.name))
     is_val = np.zeros(rows.size, dtype=bool)
     for c in np.unique(obj):
         idx = np.flatnonzero(obj == c)

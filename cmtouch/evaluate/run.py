@@ -39,6 +39,7 @@ from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate.features import cached_features, raw_features, stack_touch_inputs
 from cmtouch.evaluate.fewshot import FewShotConfig, random_encoder_features
 from cmtouch.pretrain_plan import run_dir
+from cmtouch.seeding import derive_seed
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -246,7 +247,7 @@ def build_methods(
                     feats = cached_features(frozen, random_checkpoint, pool.inputs, cache_dir, pooling=p, device=device)
                 else:
                     feats = random_encoder_features(scratch_factory(normalizer), pool.inputs, pooling=p, device=device,
-                                                    seed=ex.derive_seed(root_seed, "random-encoder"))
+                                                    seed=derive_seed(root_seed, "random-encoder"))
                 methods[variant_name("random-frozen", p, headline)] = ex.FrozenFeatures(feats)
         else:
             assert checkpoint is not None
