@@ -51,7 +51,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from cmtouch.data.schema import CAMERA, TOUCH_INPUT_KEYS, touch_input
+from cmtouch.data.schema import CAMERA, EPISODE_INDEX, OBJECT_ID, TOUCH_INPUT_KEYS, touch_input
 from cmtouch.files import atomic_write_bytes
 from cmtouch.models.decoder import PAPER_CHANNELS as DECODER_CHANNELS
 from cmtouch.models.runtime import configure_cpu
@@ -224,8 +224,8 @@ def load_train_episodes(
             raise ValueError(f"load_train_episodes: test_per_class={test_per_class} but {files.manifest} holds out "
                              f"{files.test_per_class} per class; pass 0 (the manifest's split is used)")
     elif test_per_class > 0:
-        labels = [int(ep["object_id"]) for ep in episodes]
-        ids = [int(ep.get("episode_index", i)) if int(ep.get("episode_index", -1)) >= 0 else i
+        labels = [int(ep[OBJECT_ID]) for ep in episodes]
+        ids = [int(ep.get(EPISODE_INDEX, i)) if int(ep.get(EPISODE_INDEX, -1)) >= 0 else i
                for i, ep in enumerate(episodes)]
         if len(set(ids)) != len(ids):
             raise ValueError(f"load_train_episodes: duplicate episode_index values under {root}; cannot split")
@@ -233,7 +233,7 @@ def load_train_episodes(
         episodes = [ep for ep, i in zip(episodes, ids) if i in train_ids]
     wanted = None if classes is None else {int(c) for c in classes}
     if wanted is not None:
-        episodes = [ep for ep in episodes if int(ep["object_id"]) in wanted]
+        episodes = [ep for ep in episodes if int(ep[OBJECT_ID]) in wanted]
     if not episodes:
         raise ValueError(f"load_train_episodes: no episodes of classes {sorted(wanted or [])} under {root}")
     return episodes
@@ -317,8 +317,8 @@ class EpisodeBatches:
         for i, ep in enumerate(episodes):
             t = touch_input(ep, touch_keys)
             if not np.all(np.isfinite(t)):
-                where = f"episode_index {int(ep['episode_index'])}" if "episode_index" in ep else f"episode {i}"
-                raise ValueError(f"EpisodeBatches: {where} (object {int(np.asarray(ep['object_id']).ravel()[0])}) "
+                where = f"episode_index {int(ep[EPISODE_INDEX])}" if EPISODE_INDEX in ep else f"episode {i}"
+                raise ValueError(f"EpisodeBatches: {where} (object {int(np.asarray(ep[OBJECT_ID]).ravel()[0])}) "
                                  f"has NaN/Inf in its touch input {list(touch_keys)}")
             if CAMERA not in ep:
                 raise ValueError(f"EpisodeBatches: episode {i} has no {CAMERA!r}")
@@ -811,7 +811,7 @@ def _batch_source(config: PretrainConfig, episodes: Sequence[Mapping[str, Any]] 
                                        verify=verify)
     elif config.classes is not None:
         wanted = set(config.classes)
-        episodes = [ep for ep in episodes if int(ep["object_id"]) in wanted]
+        episodes = [ep for ep in episodes if int(ep[OBJECT_ID]) in wanted]
     source = EpisodeBatches(episodes, config.batch_size, config.seq_len, config.vision_steps,
                             config.seed, rank, config.touch_keys)
     if source.frame_shape != (config.image_size, config.image_size, 3):

@@ -48,6 +48,7 @@ from typing import Any
 from cmtouch.data import tfrecord
 from cmtouch.data.layout import HELD_OUT_RE, index_of
 from cmtouch.data.manifest import MANIFEST_NAME, Manifest, ManifestError, check_shard
+from cmtouch.data.schema import EPISODE_INDEX
 from cmtouch.files import sha256_file
 
 __all__ = [
@@ -168,7 +169,7 @@ class DatasetFiles:
             if self.manifest is not None:
                 class_id, start, _end = self.shard_ranges[path]
                 expected = index_of(str(self.dataset), class_id, start + index)
-                got = ep.get("episode_index")
+                got = ep.get(EPISODE_INDEX)
                 if got is not None and int(got) >= 0 and int(got) != expected:
                     raise DatasetError(f"{path}: record {index} holds episode {int(got)}, the manifest's range "
                                        f"says {expected}; the shard does not match its name")

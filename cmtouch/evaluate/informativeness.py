@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from cmtouch.data.schema import TOUCH_INPUT_KEYS, touch_input
+from cmtouch.data.schema import OBJECT_ID, TOUCH_INPUT_KEYS, touch_input
 from cmtouch.evaluate.features import raw_features
 from cmtouch.files import atomic_write_text
 
@@ -49,7 +49,7 @@ def informativeness_inputs(episodes: Iterable[Mapping[str, Any]], keys: Sequence
     eps = list(episodes)
     if not eps:
         raise ValueError("informativeness_inputs: no episodes")
-    labels = np.array([int(e["object_id"]) for e in eps], dtype=np.int64)
+    labels = np.array([int(e[OBJECT_ID]) for e in eps], dtype=np.int64)
     index = np.zeros(len(eps), np.int64)
     for c in np.unique(labels):
         index[labels == c] = np.arange(np.count_nonzero(labels == c))

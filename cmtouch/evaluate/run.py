@@ -161,7 +161,7 @@ def load_pool(data_dir: str | Path, dataset: str, *, verify: bool = True, allow_
       ValueError: a bad dataset (naming the file), or NaN/Inf in an episode (naming it).
     """
     from cmtouch.data.dataset import resolve_dataset
-    from cmtouch.data.schema import TOUCH_INPUT_KEYS
+    from cmtouch.data.schema import OBJECT_ID, ORIENTATION_ID, TOUCH_INPUT_KEYS
 
     root = Path(data_dir) / dataset
     files = resolve_dataset(root, verify=verify, allow_incomplete=allow_incomplete)
@@ -174,15 +174,15 @@ def load_pool(data_dir: str | Path, dataset: str, *, verify: bool = True, allow_
         for key in TOUCH_INPUT_KEYS:
             if not np.all(np.isfinite(np.asarray(ep[key]))):
                 raise ValueError(f"{root}: episode {ep.get('episode_index', len(episodes))} (object "
-                                 f"{int(np.asarray(ep['object_id']).ravel()[0])}) has NaN/Inf in {key!r}")
+                                 f"{int(np.asarray(ep[OBJECT_ID]).ravel()[0])}) has NaN/Inf in {key!r}")
         episodes.append(ep)
         is_test.append(held)
     if not episodes:
         raise ValueError(f"no episodes under {root}")
-    obj = np.array([int(np.asarray(e["object_id"]).ravel()[0]) for e in episodes], dtype=np.int64)
+    obj = np.array([int(np.asarray(e[OBJECT_ID]).ravel()[0]) for e in episodes], dtype=np.int64)
     ori = None
-    if dataset == "ycb" and all("orientation_id" in e for e in episodes):
-        ori = np.array([int(np.asarray(e["orientation_id"]).ravel()[0]) for e in episodes], dtype=np.int64)
+    if dataset == "ycb" and all(ORIENTATION_ID in e for e in episodes):
+        ori = np.array([int(np.asarray(e[ORIENTATION_ID]).ravel()[0]) for e in episodes], dtype=np.int64)
     return ex.EpisodePool(dataset, obj, np.array(is_test, dtype=bool), ori, stack_touch_inputs(episodes))
 
 
