@@ -17,8 +17,8 @@ from cmtouch.data import objects
 from cmtouch.data.layout import LAYOUT_VERSION, MAX_EPISODE_INDEX, index_of
 from cmtouch.data.objects import NUM_CLASSES, NUM_POSES
 
-#: Test episodes per class when not given.
-DEFAULT_TEST_PER_CLASS: dict[str, int] = {"props": 20, "ycb": 60}
+#: Test episodes per class when not given (YCB: one per pose, so the test split covers every pose).
+DEFAULT_TEST_PER_CLASS: dict[str, int] = {"props": 20, "ycb": NUM_POSES}
 #: Episodes per shard when not given: ~125 MB per shard at 200 steps of 64×64 frames.
 DEFAULT_SHARD_SIZE = 50
 #: The policy when not given (the exploration study's choice; see policies.py).
