@@ -147,8 +147,12 @@ class HandPhysics(dm_mujoco.Physics):
 
     # -- dm_control hooks ---------------------------------------------------
     def after_reset(self) -> None:
-        """``mj_forward`` with the actuators on (dm_control's turns them off)."""
-        self.forward()
+        """``mj_forward`` with the actuators on (dm_control's turns them off), never raising.
+
+        A warning here is not an instability of the episode: :meth:`step`
+        counts only the warnings of its own physics steps.
+        """
+        mujoco.mj_forward(self.model.ptr, self.data.ptr)
 
     def step(self, nstep: int = 1) -> None:
         """Advances ``nstep`` physics steps; records in :attr:`stable` whether they stayed stable.
@@ -179,7 +183,7 @@ class HandPhysics(dm_mujoco.Physics):
     def place_object(self, position: np.ndarray) -> None:
         """Moves the object's frame (keeping its orientation) and recomputes the state."""
         self.set_object_frame(position)
-        self.forward()
+        mujoco.mj_forward(self.model.ptr, self.data.ptr)
 
     def hold_servos(self) -> None:
         """Sets the servo targets to the current joint angles (clipped to their ranges)."""
