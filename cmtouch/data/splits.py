@@ -61,7 +61,8 @@ def pose_cell_labels(object_ids: Sequence[int], orientation_ids: Sequence[int]) 
 
 _PURPOSE_TEST = 1
 _PURPOSE_SHOTS = 2
-DEFAULT_SHOTS: tuple[int, ...] = (1, 3, 5, 10, 25, 50, 100)
+#: The paper's N-shot grid: training episodes per class, the columns of its tables.
+SHOTS: tuple[int, ...] = (1, 3, 5, 10, 25, 50, 100)
 
 
 def _class_rng(seed: int, purpose: int, label: int) -> np.random.Generator:
@@ -137,7 +138,7 @@ def train_test_split(
 
 def nshot_subsets(
     labels: Sequence[int],
-    shots: Iterable[int] = DEFAULT_SHOTS,
+    shots: Iterable[int] = SHOTS,
     seed: int = 0,
     episode_ids: Sequence[int] | None = None,
     pool: Sequence[int] | None = None,

@@ -25,6 +25,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from cmtouch.data.splits import SHOTS
 from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate.fewshot import FewShotConfig
 from cmtouch.evaluate.run import BASELINES, canonical_method, run_experiment
@@ -43,7 +44,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="objective or baseline (raw, scratch, random); repeatable; 'all' = every one")
     p.add_argument("--dataset", choices=ex.DATASETS, action="append",
                    help="within/unseen: evaluated dataset; cross: pretraining dataset (default: both)")
-    p.add_argument("--shots", type=int, nargs="+", default=list(ex.SHOTS))
+    p.add_argument("--shots", type=int, nargs="+", default=list(SHOTS))
     p.add_argument("--seeds", type=int, default=3, help="few-shot seeds (subset draw + classifier init)")
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--data", type=Path, help="dataset root (see module doc)")

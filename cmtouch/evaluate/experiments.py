@@ -43,12 +43,12 @@ from torch import nn
 
 from cmtouch.data import splits
 from cmtouch.data.objects import OBJECT_SETS, YCB_NAMES
+from cmtouch.data.splits import SHOTS
 from cmtouch.evaluate.fewshot import FewShotConfig, fewshot_encoder, fewshot_frozen
 from cmtouch.evaluate.probes import knn, linear_probe
 from cmtouch.files import atomic_write_bytes
 from cmtouch.seeding import derive_seed
 
-SHOTS: tuple[int, ...] = (1, 3, 5, 10, 25, 50, 100)
 EXPERIMENTS: tuple[str, ...] = ("within", "unseen", "cross", "pose")
 DATASETS: tuple[str, ...] = ("props", "ycb")
 

@@ -35,6 +35,7 @@ import numpy as np
 from torch import nn
 
 from cmtouch.data.objects import OBJECT_SETS
+from cmtouch.data.splits import SHOTS
 from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate.features import cached_features, raw_features, stack_touch_inputs
 from cmtouch.evaluate.fewshot import FewShotConfig, random_encoder_features
@@ -279,7 +280,7 @@ def run_experiment(
     checkpoints: Path | None,
     out: Path,
     datasets: Sequence[str] | None = None,
-    shots: Sequence[int] = ex.SHOTS,
+    shots: Sequence[int] = SHOTS,
     seeds: int = 3,
     config: FewShotConfig = FewShotConfig(),
     cache: Path | None = None,

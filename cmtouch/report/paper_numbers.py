@@ -21,11 +21,12 @@ import dataclasses
 import re
 from collections.abc import Mapping
 
+from cmtouch.data.splits import SHOTS
+
 # Paper row names, in the paper's row order.
 PAPER_METHODS: tuple[str, ...] = ("CM-CPC", "CM-CPC-H", "CM-GEN", "CMC", "CMDC", "L3-NET", "TCN", "scratch")
 CROSS_MODAL_PAPER_METHODS: tuple[str, ...] = PAPER_METHODS[:-1]
-PAPER_SHOTS: tuple[int, ...] = (1, 3, 5, 10, 25, 50, 100)
-SHOT_COLUMNS: tuple[str, ...] = ("1", "3", "5", "10", "25", "50", "100", "mean")
+SHOT_COLUMNS: tuple[str, ...] = (*(str(k) for k in SHOTS), "mean")
 # Table 4's column order (the supplement's alphabetical order = our YCB ids 0..9).
 YCB_OBJECT_COLUMNS: tuple[str, ...] = (
     "banana", "bleach", "cracker_box", "driller", "mug",

@@ -29,11 +29,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from cmtouch.data.splits import SHOTS
 from cmtouch.evaluate.stats import with_run_ids
 from cmtouch.files import atomic_write_text
 from cmtouch.report.paper_numbers import (
     PAPER_METHODS,
-    PAPER_SHOTS,
     SUPPLEMENT_BLOCKS,
     YCB_OBJECT_COLUMNS,
     PaperBlock,
@@ -153,7 +153,7 @@ def shot_block(
     source: str,
     target: str,
     methods: Sequence[str],
-    shots: Sequence[int] = PAPER_SHOTS,
+    shots: Sequence[int] = SHOTS,
     average_objects: bool = False,
 ) -> Block:
     """A block of columns shots + "mean" for one (experiment, source, target).
@@ -207,7 +207,7 @@ def _methods_in(results: pd.DataFrame, experiment: str, methods: Sequence[str] |
     return tuple(order_methods([m for m in have if "@" not in m]))
 
 
-def feature_variants_table(results: pd.DataFrame, shots: Sequence[int] = PAPER_SHOTS, headline: str | None = None) -> Table:
+def feature_variants_table(results: pd.DataFrame, shots: Sequence[int] = SHOTS, headline: str | None = None) -> Table:
     """Every method under every episode feature (within experiment): blocks Props | YCB.
 
     Rows are ``<method>`` (the headline feature) and ``<method>@<pooling>``
@@ -223,7 +223,7 @@ def feature_variants_table(results: pd.DataFrame, shots: Sequence[int] = PAPER_S
                  rows, blocks)
 
 
-def main_table(results: pd.DataFrame, methods: Sequence[str] | None = None, shots: Sequence[int] = PAPER_SHOTS) -> Table:
+def main_table(results: pd.DataFrame, methods: Sequence[str] | None = None, shots: Sequence[int] = SHOTS) -> Table:
     """Few-shot classification, pretrained on the whole dataset: blocks Props | YCB."""
     rows = _methods_in(results, "within", methods)
     blocks = tuple(
@@ -242,7 +242,7 @@ def _supplement_blocks(number: int) -> list[PaperBlock]:
 
 
 def supplement_table(results: pd.DataFrame, number: int, methods: Sequence[str] | None = None,
-                     shots: Sequence[int] = PAPER_SHOTS) -> Table:
+                     shots: Sequence[int] = SHOTS) -> Table:
     """Supplement Table 1 (Props unseen), 2 (YCB unseen) or 3 (cross-dataset), our numbers."""
     if number not in (1, 2, 3):
         raise ValueError(f"supplement_table takes 1, 2 or 3 (Table 4 is pose_object_table), got {number}")
@@ -257,7 +257,7 @@ def supplement_table(results: pd.DataFrame, number: int, methods: Sequence[str] 
     return Table(f"supplement_table{number}", captions[number] + " Accuracy %, mean ± std over seeds.", rows, blocks)
 
 
-def pose_table(results: pd.DataFrame, methods: Sequence[str] | None = None, shots: Sequence[int] = PAPER_SHOTS) -> Table:
+def pose_table(results: pd.DataFrame, methods: Sequence[str] | None = None, shots: Sequence[int] = SHOTS) -> Table:
     """Pose estimation: accuracy averaged over objects, per shot count (+ mean)."""
     rows = _methods_in(results, "pose", methods)
     block = shot_block(results, "YCB pose (mean over objects)", "pose", "ycb:all", "ycb:pose", rows, shots,
@@ -367,7 +367,7 @@ def write_table(table: Table, out_dir: str | os.PathLike[str]) -> dict[str, Path
 
 # ----------------------------------------------------------------------------- paper comparison
 
-def compare_with_paper(results: pd.DataFrame, shots: Sequence[int] = PAPER_SHOTS) -> pd.DataFrame:
+def compare_with_paper(results: pd.DataFrame, shots: Sequence[int] = SHOTS) -> pd.DataFrame:
     """Every cell of supplement Tables 1–4: paper vs ours (in %), difference ours − paper.
 
     A paper row is matched to the results' method whose ``paper_method_name``
@@ -439,7 +439,7 @@ def _has_values(table: Table) -> bool:
     return any(c.value is not None for b in table.blocks for c in b.cells.values())
 
 
-def write_all(results: pd.DataFrame, out_dir: str | os.PathLike[str], shots: Sequence[int] = PAPER_SHOTS,
+def write_all(results: pd.DataFrame, out_dir: str | os.PathLike[str], shots: Sequence[int] = SHOTS,
               pose_shots: Sequence[int] | None = None, pose_object_shot: int | None = 10,
               headline: str | None = None) -> dict[str, dict[str, Path]]:
     """Writes every table whose experiment has results, plus the paper comparison.
