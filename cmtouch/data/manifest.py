@@ -242,6 +242,20 @@ class Manifest:
                 cell[p] = cell.get(p, 0) + n
         return {c: dict(sorted(v.items())) for c, v in sorted(out.items())}
 
+    def counts_per_pose(self) -> dict[int, int]:
+        """Pose id → episodes on disk, over all classes.
+
+        Returns:
+          For YCB every pose id 0…59, in order, including those with no
+          episode (a histogram's bins); for props ``{-1: episodes}`` (none:
+          ``{}``).
+        """
+        out = dict.fromkeys(range(NUM_POSES), 0) if self.dataset == "ycb" else {}
+        for s in self.shards.values():
+            for p, n in s.poses.items():
+                out[p] = out.get(p, 0) + n
+        return dict(sorted(out.items()))
+
     def num_episodes(self) -> int:
         """Episodes on disk."""
         return sum(s.count for s in self.shards.values())
