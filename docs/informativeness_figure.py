@@ -35,7 +35,8 @@ def main(runs: str) -> None:
             print(f"skipping {path} (not measured here)")
             continue
         curves.append((label, pd.read_csv(path), style))
-    fig = plot_curves(curves, 1 / 48, chance_label="chance (48 classes)", percent=True,
+    fig = plot_curves(curves, 1 / 48, chance_label="chance (48 classes)",
+                      chance_style={"color": "grey", "ls": ":", "lw": 1}, percent=True,
                       reference=("paper (props few-shot)", PAPER), goal=(0.80, 1.0),
                       title="48 props: touch-only classifier by episodes per class", figsize=(5.0, 3.4),
                       marker_size=4, legend={"fontsize": 7, "loc": "upper left"})

@@ -62,6 +62,17 @@ def test_plot_curves_means_over_seeds_and_draws_every_part(tmp_path):
     assert ax.lines[0].get_markersize() == 4 and ax.get_title() == "t" and len(ax.patches) == 1
 
 
+def test_plot_curves_chance_line_is_dotted_black_unless_styled():
+    curve = pd.DataFrame({"shots": [1, 10], "seed": [0, 0], "accuracy": [0.2, 0.6]})
+    chance = ev_inf.plot_curves([("raw", curve, "o-")], 0.1).axes[0].lines[-1]
+    assert chance.get_linestyle() == ":" and matplotlib.colors.to_hex(chance.get_color()) == "#000000"
+    # The CLI and docs/informativeness_figure.py keep the grey line their figures always had.
+    styled = ev_inf.plot_curves([("raw", curve, "o-")], 0.1, chance_style={"color": "grey", "ls": ":", "lw": 1})
+    chance = styled.axes[0].lines[-1]
+    assert matplotlib.colors.to_hex(chance.get_color()) == "#808080" and chance.get_linewidth() == 1
+    assert chance.get_linestyle() == ":" and chance.get_label() == "chance"
+
+
 def test_informativeness_curve_on_separable_data():
     rng = np.random.default_rng(0)
     labels = np.repeat([3, 7], 12)

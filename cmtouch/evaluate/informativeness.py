@@ -161,6 +161,7 @@ def plot_curves(
     chance: float,
     *,
     chance_label: str = "chance",
+    chance_style: Mapping[str, Any] | None = None,
     percent: bool = False,
     reference: tuple[str, Mapping[int, float]] | None = None,
     goal: tuple[float, float] | None = None,
@@ -174,8 +175,9 @@ def plot_curves(
     Args:
       curves: (label, :func:`informativeness_curve` rows, matplotlib format
         such as ``"o-"``) per line; a shot's accuracy is the mean over its seeds.
-      chance: the chance accuracy (0–1), drawn dotted.
+      chance: the chance accuracy (0–1), a horizontal line.
       chance_label: its legend entry.
+      chance_style: keyword arguments of its ``Axes.axhline`` (None: dotted black, ``{"ls": ":", "c": "k"}``).
       percent: accuracy in percent on a 0–100 axis (else 0–1, axis fitted to the data).
       reference: (label, {shots: accuracy}) drawn as black stars, e.g. the paper's numbers.
       goal: (low, high) accuracy band shaded green, e.g. the target range.
@@ -198,7 +200,7 @@ def plot_curves(
     if reference is not None:
         name, points = reference
         ax.plot(list(points), [scale * v for v in points.values()], "k*", ms=9, label=name)
-    ax.axhline(scale * chance, ls=":", c="k", label=chance_label)
+    ax.axhline(scale * chance, **(chance_style if chance_style is not None else {"ls": ":", "c": "k"}), label=chance_label)
     if goal is not None:
         ax.axhspan(scale * goal[0], scale * goal[1], color="tab:green", alpha=0.07)
     ax.set_xscale("log")
@@ -274,6 +276,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     matplotlib.use("Agg")
     fig = plot_curves([(f"{a.classifier} classifier", curve, "o-")], 1 / len(classes),
+                      chance_style={"color": "grey", "ls": ":"},
                       title=f"{a.dataset}: {len(classes)} classes, {a.policy} policy", figsize=(4.2, 3.0),
                       legend={"fontsize": 8})
     fig.tight_layout()
