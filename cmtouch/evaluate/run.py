@@ -13,14 +13,18 @@ random init on the few-shot labels) and ``random`` (frozen randomly initialised
 encoder); optionally ``<objective>+finetune``, ``<objective>+linear`` and
 ``<objective>+knn``.
 
-Input layout (the assumptions live in ``find_checkpoint`` and ``load_pool``):
-* ``data/<props|ycb>/`` holds the dataset's TFRecords; files
-  whose name has ``val`` or ``test`` as a token are the held-out test
-  episodes (the same rule pretraining uses to skip them); the release's
-  few-shot subset files (``..._train48``) and per-object pose files
-  (``..._obj3_...``) are skipped because they repeat the training episodes.
-* ``checkpoints/<objective>/<dataset>-<all|set1|set2>/ckpt-*.pt``;
-  the highest step is used.
+Input layout (read by :func:`load_pool` and :func:`find_checkpoint`):
+* ``data/<props|ycb>/`` holds the dataset's TFRecords
+  (:func:`cmtouch.data.dataset.resolve_dataset`): with a ``manifest.json``
+  exactly its shards and its held-out split; without one (the release) the
+  files whose name has ``val`` or ``test`` as a token are the held-out test
+  episodes (:data:`cmtouch.data.layout.HELD_OUT_RE`, the rule pretraining
+  uses too), and the release's few-shot subset files (``..._train48``) and
+  per-object pose files (``..._obj3_...``) are skipped because they repeat
+  the training episodes.
+* ``checkpoints/<objective>/<dataset>-<all|set1|set2>[-seed<N>]/ckpt-*.pt``
+  (:func:`cmtouch.pretrain_plan.run_dir`); the run's configured final step is
+  used unless another is asked for.
 """
 
 from __future__ import annotations
