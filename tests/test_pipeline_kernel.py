@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import tempfile
 from pathlib import Path
 
@@ -23,7 +24,9 @@ def test_stage_kernels_use_local_sockets_and_leave_nothing_behind(tmp_path, monk
     (presets / "p.yaml").write_text("stages:\n  - notebook: hello.ipynb\n    parameters: {x: 7}\n")
     monkeypatch.setattr(pipeline, "NOTEBOOKS", notebooks)
     monkeypatch.setattr(pipeline, "PRESETS", presets)
-    before = set(Path(tempfile.gettempdir()).glob("cmtouch-kernel-*"))
+    # This process's kernel sockets only: a pipeline running beside the tests has its own (its pid).
+    mine = f"cmtouch-kernel-{os.getpid()}-*"
+    before = set(Path(tempfile.gettempdir()).glob(mine))
 
     pipeline.run("p", tmp_path / "runs", tmp_path / "fig", artifacts_dir=tmp_path / "art")
 
@@ -31,4 +34,4 @@ def test_stage_kernels_use_local_sockets_and_leave_nothing_behind(tmp_path, monk
     assert "x is 7" in "".join(o.get("text", "") for c in executed.cells for o in c.get("outputs", []))
     err = capfd.readouterr().err
     assert "without encryption" not in err   # ipykernel's warning for TCP kernels
-    assert set(Path(tempfile.gettempdir()).glob("cmtouch-kernel-*")) == before   # sockets removed
+    assert set(Path(tempfile.gettempdir()).glob(mine)) == before   # sockets removed
