@@ -34,11 +34,11 @@ import numpy as np
 import pandas as pd
 
 from cmtouch.collect.policies import Policy, make_policy
-from cmtouch.data.schema import CONTACTS, TOUCH_INPUT_KEYS, touch_input
+from cmtouch.data.schema import CONTACTS, TOUCH_INPUT_KEYS, touch_input, touch_input_dim
 from cmtouch.files import atomic_write_npz, atomic_write_text
 from cmtouch.seeding import derive_seeds
 from cmtouch.sim.env import EnvConfig, TouchEnv, rollout
-from cmtouch.sim.hand import FINGERS, distal_geom
+from cmtouch.sim.hand import FINGERS, NUM_FINGERS, distal_geom
 
 COVERAGE_RADIUS = 0.003
 COVERAGE_POINTS = 2000
@@ -286,8 +286,8 @@ def generate_episodes(cfg: GenerationConfig, classes: Sequence[int], per_class: 
     xs, ys, idx, cs = [], [], [], []
     for c in classes:
         c = int(c)
-        old = have.get(c, {"inputs": np.zeros((0, cfg.episode_steps, 63), np.float32),
-                           "contacts": np.zeros((0, cfg.episode_steps, 5), bool)})
+        old = have.get(c, {"inputs": np.zeros((0, cfg.episode_steps, touch_input_dim()), np.float32),
+                           "contacts": np.zeros((0, cfg.episode_steps, NUM_FINGERS), bool)})
         n_old = len(old["inputs"])
         new = [fresh[(c, i)] for i in range(n_old, per_class)]
         x = np.concatenate([old["inputs"], np.stack([a for a, _ in new])]) if new else old["inputs"]
