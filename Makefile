@@ -47,10 +47,11 @@ reproduce: install
 	$(PY) -m cmtouch.pipeline --preset '$(PRESET)'$(if $(filter 1 yes true,$(DRY_RUN)), --dry-run)
 
 # Rerun PRESET into a temporary directory and compare its tables with the committed figures/$(PRESET)/
-# (tolerances: cmtouch/report/verify.py); exit 1 on a mismatch. COMPARE_ONLY=DIR compares an existing rerun.
+# (tolerances: cmtouch/report/verify.py); exit 1 on a mismatch. COMPARE_ONLY=DIR compares an existing rerun;
+# KEEP=1 keeps the rerun's directory on success too (it is always kept on a mismatch).
 .PHONY: verify
 verify: install
-	$(PY) -m cmtouch.report.verify --preset '$(PRESET)'$(if $(COMPARE_ONLY), --compare-only '$(COMPARE_ONLY)')
+	$(PY) -m cmtouch.report.verify --preset '$(PRESET)'$(if $(COMPARE_ONLY), --compare-only '$(COMPARE_ONLY)')$(if $(filter 1 yes true,$(KEEP)), --keep)
 
 # JupyterLab on notebooks/ (the kernel runs there; the notebooks resolve every path against the repo root).
 lab: install
