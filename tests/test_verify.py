@@ -47,6 +47,21 @@ def _edit(path: Path, where: dict[str, str], column: str, value) -> dict[str, st
     return old
 
 
+def _set_n_test(path: Path, n_test: int) -> None:
+    """Sets (or adds) every row's ``n_test``: 0 = unknown, the rule of tables written before it was recorded."""
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        rows, fields = list(reader), list(reader.fieldnames or [])
+    if "n_test" not in fields:
+        fields.append("n_test")
+    for row in rows:
+        row["n_test"] = str(n_test)
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields, lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+
+
 def _by_name(results) -> dict[str, verify.TableResult]:
     return {r.name: r for r in results}
 
@@ -64,29 +79,58 @@ def test_a_directory_matches_itself(rerun: Path, capsys) -> None:
     assert "MISMATCH" not in out and "MATCH         tables/findings.csv: 7/7" in out
 
 
-def test_a_cell_moved_beyond_its_ci_is_named(rerun: Path, capsys) -> None:
+def test_a_cell_moved_beyond_its_ci_is_named(rerun: Path, capsys, tmp_path: Path) -> None:
+    reference = tmp_path / "reference"
+    shutil.copytree(rerun, reference)
     cells = rerun / "tables" / "fewshot_main_cells.csv"
+    for d in (reference, rerun):   # large test sets: the seeds' spread decides
+        _set_n_test(d / "tables" / "fewshot_main_cells.csv", 10_000)
     row = {"block": "Props", "method": "CM-CPC", "column": "2"}   # 68.75 ± 8.84 over 2 seeds: tolerance 17.7
     old = _edit(cells, row, "mean", 68.75 + 10)                   # within: 2·sqrt(2·8.84²/2) = 17.7 > 10
-    assert _by_name(verify.compare_dirs(SMOKE, rerun))["tables/fewshot_main_cells.csv"].ok
+    assert _by_name(verify.compare_dirs(reference, rerun))["tables/fewshot_main_cells.csv"].ok
     _edit(cells, row, "mean", float(old["mean"]) + 25)            # beyond
-    r = _by_name(verify.compare_dirs(SMOKE, rerun))["tables/fewshot_main_cells.csv"]
+    r = _by_name(verify.compare_dirs(reference, rerun))["tables/fewshot_main_cells.csv"]
     assert not r.ok and len(r.mismatches) == 1
     assert "Props / CM-CPC / column 2" in r.mismatches[0] and "93.75" in r.mismatches[0]
-    assert verify.main(["--preset", "smoke", "--compare-only", str(rerun), "--reference-artifacts", str(rerun)]) == 1
+    assert verify.main(["--preset", "smoke", "--reference", str(reference), "--compare-only", str(rerun),
+                        "--reference-artifacts", str(rerun)]) == 1
     out = capsys.readouterr().out
     assert "MISMATCH      tables/fewshot_main_cells.csv" in out and "Props / CM-CPC / column 2" in out
     assert "mismatched: tables/fewshot_main_cells.csv" in out
 
 
-def test_one_seed_cells_use_the_floor(rerun: Path) -> None:
+def test_one_seed_cells_use_the_floor(rerun: Path, tmp_path: Path) -> None:
+    reference = tmp_path / "reference"
+    shutil.copytree(rerun, reference)
     cells = rerun / "tables" / "supplement_table1_cells.csv"     # one seed a cell: std 0
+    for d in (reference, rerun):   # test set size unknown (tables written before n_test): std and the floor decide
+        _set_n_test(d / "tables" / "supplement_table1_cells.csv", 0)
     row = {"block": "Props: set1 → set2", "method": "CM-CPC", "column": "1"}
     _edit(cells, row, "mean", 100.0 - verify.CELL_FLOOR)
-    assert _by_name(verify.compare_dirs(SMOKE, rerun))["tables/supplement_table1_cells.csv"].ok
+    assert _by_name(verify.compare_dirs(reference, rerun))["tables/supplement_table1_cells.csv"].ok
     _edit(cells, row, "mean", 100.0 - verify.CELL_FLOOR - 0.5)
-    assert not _by_name(verify.compare_dirs(SMOKE, rerun))["tables/supplement_table1_cells.csv"].ok
-    assert _by_name(verify.compare_dirs(SMOKE, rerun, floor=6.0))["tables/supplement_table1_cells.csv"].ok
+    assert not _by_name(verify.compare_dirs(reference, rerun))["tables/supplement_table1_cells.csv"].ok
+    assert _by_name(verify.compare_dirs(reference, rerun, floor=6.0))["tables/supplement_table1_cells.csv"].ok
+
+
+def test_small_test_sets_allow_their_own_granularity(rerun: Path, tmp_path: Path) -> None:
+    """Two seeds that agree by chance (std 0) on 8 test episodes: one episode (12.5 points) is noise there,
+    not on 480 episodes."""
+    reference = tmp_path / "reference"
+    shutil.copytree(rerun, reference)
+    name = "tables/fewshot_main_cells.csv"
+    row = {"block": "Props", "method": "CM-CPC", "column": "1"}
+    for d in (reference, rerun):
+        _edit(d / name, row, "std", 0.0)
+        _edit(d / name, row, "mean", 25.0)
+    _edit(rerun / name, row, "mean", 37.5)
+    for n_test, ok in ((8, True), (480, False), (0, False)):
+        for d in (reference, rerun):
+            _set_n_test(d / name, n_test)
+        assert _by_name(verify.compare_dirs(reference, rerun))[name].ok is ok, n_test
+    # the spread itself: binomial on a smoothed rate, 0 when unknown
+    assert verify._test_set_spread(25.0, 8) == pytest.approx(100 * (2.5 / 9 * 6.5 / 9 / 8) ** 0.5)
+    assert verify._test_set_spread(100.0, 8) > 0 and verify._test_set_spread(50.0, 0) == 0
 
 
 def test_seed_counts_empty_cells_and_missing_rows(rerun: Path) -> None:
@@ -153,14 +197,16 @@ def test_informativeness_within_seed_spread_or_binomial(tmp_path: Path) -> None:
 
 def test_informativeness_found_in_artifacts(tmp_path: Path, rerun: Path) -> None:
     ref_art, new_art = tmp_path / "ref_art", tmp_path / "new_art"
+    reference = tmp_path / "reference"   # the compared tables without figures' own informativeness CSVs
+    shutil.copytree(rerun, reference)
     _informativeness(ref_art / "data" / "props" / "informativeness.csv", [(1, 0, 0.625), (2, 0, 0.625)])
     _informativeness(new_art / "data" / "props" / "informativeness.csv", [(1, 0, 0.625), (2, 0, 0.625)])
-    results = _by_name(verify.compare_dirs(SMOKE, rerun, ref_art, new_art))
+    results = _by_name(verify.compare_dirs(reference, rerun, ref_art, new_art))
     assert results["informativeness (props)"].ok and results["informativeness (props)"].matched == 2
     assert results["informativeness (ycb)"].skipped  # Not in the reference: reported, not failed.
     (new_art / "data" / "props" / "informativeness.csv").unlink()
-    assert not _by_name(verify.compare_dirs(SMOKE, rerun, ref_art, new_art))["informativeness (props)"].ok
-    text = verify.format_report(verify.compare_dirs(SMOKE, rerun, ref_art, new_art))
+    assert not _by_name(verify.compare_dirs(reference, rerun, ref_art, new_art))["informativeness (props)"].ok
+    text = verify.format_report(verify.compare_dirs(reference, rerun, ref_art, new_art))
     assert "NOT COMPARED  informativeness (ycb)" in text and "MISMATCH      informativeness (props)" in text
 
 

@@ -52,12 +52,16 @@ class Cell:
       std: std over seeds in %, or None.
       n: number of seeds behind the value.
       note: why ``value`` is None ("" when it is set).
+      n_test: test episodes behind one seed's accuracy (0: unknown). With the
+        seeds it says how finely a cell can move: one episode of 8 is 12.5 points
+        (``make verify`` reads it).
     """
 
     value: float | None
     std: float | None = None
     n: int = 0
     note: str = ""
+    n_test: int = 0
 
     def __post_init__(self) -> None:
         if self.value is None and not self.note:
@@ -118,13 +122,21 @@ def order_methods(methods: Sequence[str]) -> list[str]:
     return sorted(dict.fromkeys(methods), key=key)
 
 
-def _cell_from(acc: pd.Series, notes: pd.Series) -> Cell:
+def _n_test(rows: pd.DataFrame) -> int:
+    """Test episodes behind one seed's accuracy: the smallest over the rows (0 when not recorded)."""
+    if "n_test" not in rows or rows.empty:
+        return 0
+    n = pd.to_numeric(rows["n_test"], errors="coerce").dropna()
+    return int(n.min()) if not n.empty else 0
+
+
+def _cell_from(acc: pd.Series, notes: pd.Series, n_test: int = 0) -> Cell:
     vals = acc.dropna().to_numpy(dtype=float)
     if vals.size == 0:
         reasons = sorted({n for n in notes if isinstance(n, str) and n})
         return Cell(None, note="; ".join(reasons) if reasons else NOT_RUN)
     std = float(vals.std(ddof=1)) * 100 if vals.size > 1 else 0.0
-    return Cell(float(vals.mean()) * 100, std, int(vals.size))
+    return Cell(float(vals.mean()) * 100, std, int(vals.size), n_test=n_test)
 
 
 def _select(results: pd.DataFrame, experiment: str, source: str, target: str) -> pd.DataFrame:
@@ -134,11 +146,15 @@ def _select(results: pd.DataFrame, experiment: str, source: str, target: str) ->
 
 def _per_seed(df: pd.DataFrame, average_objects: bool) -> pd.DataFrame:
     """(method, shot, seed) → accuracy; for pose, the mean over objects (all must be present)."""
+    if "n_test" not in df:
+        df = df.assign(n_test=0)
     if not average_objects:
-        return df[["method", "shot", "seed", "accuracy", "note"]]
+        return df[["method", "shot", "seed", "accuracy", "note", "n_test"]]
     n_obj = df["object"].nunique()
     g = df.groupby(["method", "shot", "seed"], sort=False)
-    out = g.agg(accuracy=("accuracy", "mean"), n=("accuracy", "count"), note=("note", "first")).reset_index()
+    # A seed's mean over objects rests on all their test episodes together.
+    out = g.agg(accuracy=("accuracy", "mean"), n=("accuracy", "count"), note=("note", "first"),
+                n_test=("n_test", "sum")).reset_index()
     # A seed counts only when every object has a result; otherwise the mean would mix objects.
     out.loc[out["n"] < n_obj, "accuracy"] = np.nan
     short = (out["n"] < n_obj) & (out["note"] == "")
@@ -177,7 +193,7 @@ def shot_block(
         dm = df[df["method"] == m]
         for k in shots:
             dk = dm[dm["shot"] == k]
-            cells[(m, str(k))] = _cell_from(dk["accuracy"], dk["note"])
+            cells[(m, str(k))] = _cell_from(dk["accuracy"], dk["note"], _n_test(dk))
     # Mean over the shots every method of the block has.
     common = [k for k in shots if all(cells[(m, str(k))].value is not None for m in methods)]
     col = "mean" if len(common) == len(shots) else f"mean ({','.join(map(str, common))})" if common else "mean"
@@ -195,7 +211,7 @@ def shot_block(
             cells[(m, col)] = Cell(None, note=f"n/a: no seed has all shots {common}")
             continue
         std = float(per_seed.std(ddof=1)) * 100 if per_seed.size > 1 else 0.0
-        cells[(m, col)] = Cell(float(per_seed.mean()) * 100, std, int(per_seed.size))
+        cells[(m, col)] = Cell(float(per_seed.mean()) * 100, std, int(per_seed.size), n_test=_n_test(dm))
     return Block(title, tuple(str(k) for k in shots) + (col,), cells)
 
 
@@ -275,7 +291,7 @@ def pose_object_table(results: pd.DataFrame, shot: int = 10, methods: Sequence[s
     for m in rows:
         for obj in YCB_OBJECT_COLUMNS:
             d = df[(df["method"] == m) & (df["object"] == obj)]
-            cells[(m, obj)] = _cell_from(d["accuracy"], d["note"])
+            cells[(m, obj)] = _cell_from(d["accuracy"], d["note"], _n_test(d))
     block = Block(f"{shot}-shot pose estimation", YCB_OBJECT_COLUMNS, cells)
     return Table(f"pose_objects_{shot}shot", f"Evaluation on {shot}-shots pose estimation of all ten YCB objects (%).",
                  rows, (block,))
@@ -344,7 +360,8 @@ def to_frames(table: Table) -> tuple[pd.DataFrame, pd.DataFrame]:
                 key = f"{b.title}|{c}" if len(table.blocks) > 1 else c
                 row[key] = round(cell.value, 2) if cell.value is not None else cell.note
                 cell_rows.append(dict(table=table.name, block=b.title, method=display_name(r), result_method=r, column=c,
-                                      mean=cell.value, std=cell.std, n_seeds=cell.n, best=r in best_cols[c], note=cell.note))
+                                      mean=cell.value, std=cell.std, n_seeds=cell.n, n_test=cell.n_test,
+                                      best=r in best_cols[c], note=cell.note))
         wide_rows.append(row)
     return pd.DataFrame(wide_rows), pd.DataFrame(cell_rows)
 

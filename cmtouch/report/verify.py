@@ -25,11 +25,16 @@ What is compared, and within what:
   ``sqrt(p(1 − p)/n_test)``; the split sizes (``n_train``, ``n_test``,
   ``n_classes``) exactly. A reference without one is reported as not
   compared, not as a mismatch.
-* **Few-shot accuracies** (every ``tables/*_cells.csv``: mean, std and
-  number of seeds per cell, in %): ``|Δmean| ≤ max(2·sqrt(se₁² + se₂²),
-  floor)`` with ``se = std/√n_seeds`` and ``floor`` = :data:`CELL_FLOOR` (5
-  points; ``--floor``), the same number of seeds, and a cell that is empty
-  (not evaluated) in one is empty in the other.
+* **Few-shot accuracies** (every ``tables/*_cells.csv``: mean, std, number
+  of seeds and test episodes per cell, in %): ``|Δmean| ≤ max(2·sqrt(se₁² +
+  se₂²), floor)`` with ``se² = max(std², g²)/n_seeds``, where ``g =
+  100·sqrt(p̃(1 − p̃)/n_test)`` is the spread that the cell's test set alone
+  allows a seed (``p̃ = (p·n_test + ½)/(n_test + 1)``; a tiny test set moves in
+  steps of one episode, 12.5 points at 8, and two seeds can agree by chance,
+  std 0), ``floor`` = :data:`CELL_FLOOR` (5 points; ``--floor``); the same
+  number of seeds, and a cell that is empty (not evaluated) in one is empty in
+  the other. Tables written before ``n_test`` was recorded use ``se = std/√n``
+  (or the other side's ``n_test``).
 * **Claim verdicts** (``tables/findings.csv``): equal, claim by claim.
 
 Rows or files present on one side only are mismatches. Example::
@@ -198,11 +203,23 @@ def _cell_key(row: dict[str, str]) -> tuple[str, ...]:
     return tuple(row.get(k, "") for k in ("table", "block", "method", "result_method", "column"))
 
 
+def _test_set_spread(mean_pct: float, n_test: int) -> float:
+    """The std (points) a seed's accuracy can have from its test set's size alone: binomial, smoothed.
+
+    ``100·sqrt(p̃(1 − p̃)/n)`` with ``p̃ = (p·n + ½)/(n + 1)``, so that 0 % or 100 % on a small set is
+    not taken as certain; 0 when ``n`` is unknown.
+    """
+    if n_test <= 0:
+        return 0.0
+    p = (mean_pct / 100 * n_test + 0.5) / (n_test + 1)
+    return 100 * math.sqrt(p * (1 - p) / n_test)
+
+
 def compare_cells(ref: Path, new: Path, floor: float = CELL_FLOOR, name: str | None = None) -> TableResult:
     """A table's cells: ``|Δmean| ≤ max(2·sqrt(std₁²/n₁ + std₂²/n₂), floor)``, equal seed counts,
     empty where the other is empty."""
-    r = TableResult(name or ref.name, f"|Δmean| ≤ max(2·sqrt(se₁²+se₂²), {floor:g} points), se = std/√n; "
-                                      "n_seeds equal; empty cells stay empty")
+    r = TableResult(name or ref.name, f"|Δmean| ≤ max(2·sqrt(se₁²+se₂²), {floor:g} points), "
+                                      "se² = max(std², test-set spread²)/n_seeds; n_seeds equal; empty cells stay empty")
     a = {_cell_key(row): row for row in _read(ref)}
     b = {_cell_key(row): row for row in _read(new)}
     label = lambda k: " / ".join(p for p in (k[1], k[2], f"column {k[4]}") if p)
@@ -222,7 +239,9 @@ def compare_cells(ref: Path, new: Path, floor: float = CELL_FLOOR, name: str | N
             r.mismatches.append(f"{lab}: {na} seeds → {nb} seeds ({ma:.4g} → {mb:.4g})")
             continue
         sa, sb = _float(x.get("std")) or 0.0, _float(y.get("std")) or 0.0
-        se2 = sa ** 2 / max(na, 1) + sb ** 2 / max(nb, 1)
+        n_test = int(_float(x.get("n_test")) or _float(y.get("n_test")) or 0)
+        g2 = _test_set_spread(ma, n_test) ** 2, _test_set_spread(mb, n_test) ** 2
+        se2 = max(sa ** 2, g2[0]) / max(na, 1) + max(sb ** 2, g2[1]) / max(nb, 1)
         tol = max(2 * math.sqrt(se2), floor)
         d = abs(ma - mb)
         if d <= tol + 1e-9:
