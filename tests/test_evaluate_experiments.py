@@ -129,7 +129,8 @@ def test_missing_test_class_and_misaligned_features_are_errors():
     with pytest.raises(ValueError, match="rows"):
         ex.run_within(pool, {"m": feats[:-1]}, shots=(1,), seeds=1, config=FAST)
     bad = ex.EpisodePool("ycb", pool.object_id, np.zeros(len(pool), bool))
-    with pytest.raises(ValueError, match="no test episodes"):
+    with pytest.raises(ValueError, match="no test episodes"), \
+            pytest.warns(UserWarning, match=r"classes \[0, 1, 2\] have no test episodes"):   # said, then refused
         ex.run_within(bad, {"m": feats}, shots=(1,), seeds=1, config=FAST)
     # One class without test episodes: the others are evaluated, with a warning, and n_classes says so.
     partial = np.asarray(pool.is_test).copy()

@@ -38,13 +38,13 @@ def test_linear_conv_lstm_follow_the_sonnet_defaults() -> None:
     for layer in enc.mlp:
         std = float(layer.weight.detach().std())
         assert std == pytest.approx(TRUNC_STD / math.sqrt(layer.in_features), rel=0.06)
-        assert float(layer.weight.abs().max()) <= 2.0 / math.sqrt(layer.in_features) + 1e-6
+        assert float(layer.weight.detach().abs().max()) <= 2.0 / math.sqrt(layer.in_features) + 1e-6
         assert torch.count_nonzero(layer.bias) == 0
     h = enc.lstm.hidden_size
     assert torch.all(enc.lstm.bias_ih_l0[h : 2 * h] == FORGET_GATE_BIAS)  # forget gate (i, f, g, o)
     assert torch.count_nonzero(enc.lstm.bias_ih_l0[:h]) == 0 and torch.count_nonzero(enc.lstm.bias_hh_l0) == 0
     conv = VisionEncoder().blocks[0].conv1
-    assert float(conv.weight.std()) == pytest.approx(TRUNC_STD / math.sqrt(3 * 9), rel=0.1)
+    assert float(conv.weight.detach().std()) == pytest.approx(TRUNC_STD / math.sqrt(3 * 9), rel=0.1)
 
 
 def _latent_spread(frames: torch.Tensor, init: bool) -> float:
