@@ -213,3 +213,19 @@ def test_informativeness_found_in_artifacts(tmp_path: Path, rerun: Path) -> None
 def test_usage_errors(tmp_path: Path) -> None:
     assert verify.main(["--preset", "smoke", "--compare-only", str(tmp_path / "nope")]) == 2
     assert verify.main(["--preset", "smoke", "--reference", str(tmp_path / "nope"), "--compare-only", str(tmp_path)]) == 2
+
+
+def test_compare_only_takes_a_rerun_a_checkout_or_a_figures_directory(rerun: Path, tmp_path: Path) -> None:
+    """COMPARE_ONLY=DIR: verify's own rerun (DIR/figures), a clone that ran the preset
+    (DIR/figures/<preset>, DIR/artifacts/<preset>), or the figures directory itself."""
+    for p in SMOKE.glob("collect_informativeness_*.csv"):   # a whole rerun writes them too
+        shutil.copy(p, rerun / p.name)
+    own, clone = tmp_path / "own", tmp_path / "clone"
+    shutil.copytree(rerun, own / "figures")
+    shutil.copytree(rerun, clone / "figures" / "smoke")
+    (clone / "artifacts" / "smoke").mkdir(parents=True)
+    assert verify._layout(own, "smoke") == (own / "figures", None)
+    assert verify._layout(clone, "smoke") == (clone / "figures" / "smoke", clone / "artifacts" / "smoke")
+    assert verify._layout(rerun, "smoke") == (rerun, None)
+    for d in (own, clone, rerun):
+        assert verify.main(["--preset", "smoke", "--compare-only", str(d)]) == 0, d

@@ -6,9 +6,10 @@ smoke``) reruns the whole preset into a temporary directory
 ``artifacts/``), then compares the rerun's results with the committed
 ``figures/<preset>/`` and prints, per table, what matched and what did not.
 The exit status is 1 on any real mismatch, 0 when everything is within
-tolerance. ``--compare-only DIR`` compares an existing rerun (``DIR`` holds
-``figures/`` and ``artifacts/``, or is a figures directory itself) without
-running anything.
+tolerance. ``--compare-only DIR`` compares an existing rerun without running anything:
+``DIR`` holds ``figures/`` and ``artifacts/`` (a kept rerun), or is a
+checkout or clone that ran the preset (``figures/<preset>/``,
+``artifacts/<preset>/``), or is a figures directory itself.
 
 What is compared, and within what:
 
@@ -362,11 +363,18 @@ def format_report(results: Sequence[TableResult], shown: int = SHOWN) -> str:
     return "\n".join(lines)
 
 
-def _layout(d: Path) -> tuple[Path, Path | None]:
-    """(figures, artifacts) of a rerun directory, or of a figures directory given directly."""
-    is_figures = (d / "tables").is_dir() or any(d.glob("collect_contact_stats_*.csv"))
-    if not is_figures and (d / "figures").is_dir():
-        return d / "figures", (d / "artifacts") if (d / "artifacts").is_dir() else None
+def _layout(d: Path, preset: str) -> tuple[Path, Path | None]:
+    """(figures, artifacts) of a rerun directory (``figures/``, ``artifacts/``), of a checkout or
+    clone that ran the preset (``figures/<preset>/``, ``artifacts/<preset>/``), or of a figures
+    directory given directly."""
+    def is_figures(p: Path) -> bool:
+        return (p / "tables").is_dir() or any(p.glob("collect_contact_stats_*.csv"))
+
+    if is_figures(d):
+        return d, None
+    for figures, artifacts in ((d / "figures", d / "artifacts"), (d / "figures" / preset, d / "artifacts" / preset)):
+        if is_figures(figures):
+            return figures, artifacts if artifacts.is_dir() else None
     return d, None
 
 
@@ -406,7 +414,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.compare_only.is_dir():
             print(f"verify: no directory {args.compare_only}", file=sys.stderr)
             return 2
-        rerun_figures, rerun_artifacts = _layout(args.compare_only)
+        rerun_figures, rerun_artifacts = _layout(args.compare_only, args.preset)
     else:
         from cmtouch import pipeline
 
