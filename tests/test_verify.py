@@ -27,12 +27,23 @@ def rerun(tmp_path: Path) -> Path:
     return out
 
 
-def _edit(path: Path, where: dict[str, str], column: str, value) -> dict[str, str]:
-    """Sets ``column`` of the first row matching ``where``; returns the row as it was."""
+def _read_rows(path: Path) -> tuple[list[dict[str, str]], list[str]]:
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
-        rows, fields = list(reader), reader.fieldnames
-    assert fields is not None
+        return list(reader), list(reader.fieldnames or [])
+
+
+def _write_rows(path: Path, rows: list[dict[str, str]], fields: list[str]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields, lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _edit(path: Path, where: dict[str, str], column: str, value) -> dict[str, str]:
+    """Sets ``column`` of the first row matching ``where``; returns the row as it was."""
+    rows, fields = _read_rows(path)
+    assert fields
     for row in rows:
         if all(row[k] == v for k, v in where.items()):
             old = dict(row)
@@ -40,26 +51,18 @@ def _edit(path: Path, where: dict[str, str], column: str, value) -> dict[str, st
             break
     else:
         raise AssertionError(f"no row {where} in {path}")
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields, lineterminator="\n")
-        w.writeheader()
-        w.writerows(rows)
+    _write_rows(path, rows, fields)
     return old
 
 
 def _set_n_test(path: Path, n_test: int) -> None:
     """Sets (or adds) every row's ``n_test``: 0 = unknown, the rule of tables written before it was recorded."""
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        rows, fields = list(reader), list(reader.fieldnames or [])
+    rows, fields = _read_rows(path)
     if "n_test" not in fields:
         fields.append("n_test")
     for row in rows:
         row["n_test"] = str(n_test)
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields, lineterminator="\n")
-        w.writeheader()
-        w.writerows(rows)
+    _write_rows(path, rows, fields)
 
 
 def _by_name(results) -> dict[str, verify.TableResult]:
