@@ -69,7 +69,7 @@ CHECKPOINT_FORMAT = "cmtouch.pretrain/1"
 # Config fields that may differ between a run and its resumption.
 _RESUMABLE_CHANGES = frozenset({"steps", "ckpt_every", "device", "num_threads", "prefetch", "out_dir", "data_dir",
                                 "keep_checkpoints", "keep_steps"})
-_STREAM_BATCH, _STREAM_PAIRS = 1, 2
+_STREAM_BATCH, _STREAM_PAIRS, _STREAM_DERANGEMENT = 1, 2, 3
 
 
 def _f(default: Any, help_: str) -> Any:
@@ -114,6 +114,8 @@ class PretrainConfig:
                                 "(bf16 where the device runs it natively, else fp32; the choice is recorded in the checkpoint)")
     num_threads: int = _f(0, "torch intra-op threads (0: torch's default)")
     prefetch: int = _f(2, "batches assembled ahead by a background thread (0: inline)")
+    shuffled_pairs: bool = _f(False, "control: each window's frames come from another episode (a fixed derangement "
+                                     "of the episodes, same steps), so touch and vision are no longer paired")
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass normalisation)
@@ -293,6 +295,8 @@ class EpisodeBatches:
       seed: root seed.
       rank: distributed rank (a separate stream per rank).
       touch_keys: keys of the touch input.
+      shuffled_pairs: the control of the cross-modal claim: episode ``e``'s window takes its frames from episode
+        ``derangement[e]`` (:func:`derangement`, fixed by ``seed``; same steps), so no touch step meets its own frame.
     """
 
     def __init__(
@@ -304,6 +308,7 @@ class EpisodeBatches:
         seed: int = 0,
         rank: int = 0,
         touch_keys: Sequence[str] = TOUCH_INPUT_KEYS,
+        shuffled_pairs: bool = False,
     ) -> None:
         if not episodes:
             raise ValueError("EpisodeBatches: no episodes")
@@ -332,6 +337,13 @@ class EpisodeBatches:
         self.frame_shape = self.camera[0].shape[1:]
         if any(c.shape[1:] != self.frame_shape for c in self.camera):
             raise ValueError("EpisodeBatches: episodes disagree on the frame shape")
+        self.frame_source = np.arange(len(self.camera))
+        if shuffled_pairs:
+            lengths = {len(c) for c in self.camera}
+            if len(self.camera) < 2 or len(lengths) != 1:
+                raise ValueError("EpisodeBatches: shuffled_pairs needs >= 2 episodes of one length, got "
+                                 f"{len(self.camera)} of lengths {sorted(lengths)}")
+            self.frame_source = derangement(len(self.camera), derive_rng(self.seed, _STREAM_DERANGEMENT, form="flat"))
 
     def __len__(self) -> int:
         return len(self.touch)
@@ -347,13 +359,23 @@ class EpisodeBatches:
         else:
             steps = np.sort(np.argsort(rng.random((B, T)), axis=1)[:, :K], axis=1)
         touch = np.stack([self.touch[e][s : s + T] for e, s in zip(eps, starts)])
-        frames = np.stack([self.camera[e][s + st] for e, s, st in zip(eps, starts, steps)])
+        frames = np.stack([self.camera[self.frame_source[e]][s + st] for e, s, st in zip(eps, starts, steps)])
         return HostBatch(
             touch=torch.from_numpy(touch),
             v_steps=torch.from_numpy(steps.astype(np.int64)),
             frames=torch.from_numpy(frames),
             episodes=torch.from_numpy(eps.astype(np.int64)),
         )
+
+
+def derangement(n: int, rng: np.random.Generator) -> np.ndarray:
+    """A uniformly drawn permutation of ``range(n)`` with no fixed point (rejection sampling; ~e draws), n >= 2."""
+    if n < 2:
+        raise ValueError(f"derangement: need n >= 2, got {n}")
+    while True:
+        perm = rng.permutation(n)
+        if not np.any(perm == np.arange(n)):
+            return perm
 
 
 def _prefetched(source: EpisodeBatches, first: int, last: int, depth: int, pin: bool) -> Iterator[tuple[int, HostBatch]]:
@@ -813,7 +835,7 @@ def _batch_source(config: PretrainConfig, episodes: Sequence[Mapping[str, Any]] 
         wanted = set(config.classes)
         episodes = [ep for ep in episodes if int(ep[OBJECT_ID]) in wanted]
     source = EpisodeBatches(episodes, config.batch_size, config.seq_len, config.vision_steps,
-                            config.seed, rank, config.touch_keys)
+                            config.seed, rank, config.touch_keys, config.shuffled_pairs)
     if source.frame_shape != (config.image_size, config.image_size, 3):
         raise ValueError(f"pretrain: frames are {source.frame_shape}, config.image_size is {config.image_size}")
     return source

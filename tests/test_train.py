@@ -124,6 +124,24 @@ def test_episode_batches(episodes: list[dict]) -> None:
     assert not torch.equal(other_rank.touch, a.touch)
 
 
+def test_shuffled_pairs_take_frames_from_a_fixed_derangement(episodes: list[dict]) -> None:
+    paired = EpisodeBatches(episodes, 4, 10, 3, seed=0)
+    shuffled = EpisodeBatches(episodes, 4, 10, 3, seed=0, shuffled_pairs=True)
+    perm = shuffled.frame_source
+    assert sorted(perm.tolist()) == list(range(len(episodes))) and not np.any(perm == np.arange(len(episodes)))
+    np.testing.assert_array_equal(perm, EpisodeBatches(episodes, 4, 10, 3, seed=0, shuffled_pairs=True).frame_source)
+    a, b = paired.batch(3), shuffled.batch(3)
+    # Same windows and steps; only where the frames come from differs.
+    assert torch.equal(a.touch, b.touch) and torch.equal(a.v_steps, b.v_steps) and torch.equal(a.episodes, b.episodes)
+    for i in range(4):
+        e = int(b.episodes[i])
+        t_all = touch_input(episodes[e])
+        start = int(np.flatnonzero((t_all[:, None, :] == b.touch[i, 0].numpy()).all(-1))[0])
+        np.testing.assert_array_equal(b.frames[i].numpy(), episodes[int(perm[e])]["camera"][start + b.v_steps[i].numpy()])
+    with pytest.raises(ValueError, match="shuffled_pairs"):
+        EpisodeBatches(episodes[:1], 1, 10, 3, shuffled_pairs=True)
+
+
 def test_config_validation() -> None:
     assert PretrainConfig(objective="CM-CPC-H").objective == "cpc_h"
     assert PretrainConfig(objective="gen").learning_rate == 1e-3 and PretrainConfig(objective="l3").learning_rate == 1e-4
