@@ -1,16 +1,19 @@
 description: >
-  Method or budget? (docs/scaling.md has the decision rule, written before the run.) The small
-  preset's data (all 48 props, 10 YCB objects), then CM-GEN and CMC pretrained on props-all for 3
-  fresh seeds with checkpoints at 0-3 200 steps, a shuffled-pairs CM-GEN control, and a YCB arm;
-  each checkpoint scored on props within (1 / 5 / 20 shots, 5 few-shot seeds) against raw features
-  and the run's own step 0. Budgeted for the slower CPU kind (AMD, AVX2, fp32): README has the time.
+  Method or budget? (docs/scaling.md: the question and the decision rule, written before the run.)
+  The small preset's props data (all 48 props, 30 episodes each, 10 test), then CM-GEN and CMC
+  pretrained on props-all for 3 fresh seeds with checkpoints at 0, 100, ..., 3 200 steps, and a
+  shuffled-pairs CM-GEN control (2 seeds, the same steps); every checkpoint scored on props within
+  (1 / 5 / 20 shots, 5 few-shot seeds) against raw features and the run's own step 0. Budgeted for
+  the slower CPU kind (AMD, AVX2, fp32); the YCB arm does not fit beside it (docs/scaling.md).
 stages:
   - name: 01_collection-props
     notebook: 01_collection.ipynb
     parameters: {dataset: props, per_class: 30, test_per_class: 10, episode_steps: 200, workers: 2,
                  compare_episodes: 1, informativeness_shots: "1,5,10,20", informativeness_steps: 300}
-  - name: 01_collection-ycb
-    notebook: 01_collection.ipynb
-    parameters: {dataset: ycb, per_class: 180, test_per_class: 60, episode_steps: 100, workers: 2,
-                 compare_objects: "0,4,8", compare_episodes: 1, informativeness_shots: "1,5,10",
-                 informativeness_steps: 300}
+  # Two one-thread processes side by side: CM-GEN's step costs ~2.5x CMC's on this CPU, so the
+  # costliest runs go first. 3200 steps of 8 x 50 = 1.3e6 touch steps, 1/750 of the paper's pretraining.
+  - notebook: 07_scaling_pretrain.ipynb
+    needs: ["01_collection-props"]
+    parameters: {objectives: [gen, cmc], seeds: [100, 101, 102], steps: 3200,
+                 keep_steps: [0, 100, 200, 400, 800, 1600, 3200], control_seeds: [100, 101], ycb_seeds: [],
+                 batch_size: 8, seq_len: 50, vision_steps: 10, ckpt_every: 400, precision: auto, workers: 2}
