@@ -17,3 +17,12 @@ stages:
     parameters: {objectives: [gen, cmc], seeds: [100, 101, 102], steps: 3200,
                  keep_steps: [0, 100, 200, 400, 800, 1600, 3200], control_seeds: [100, 101], ycb_seeds: [],
                  batch_size: 8, seq_len: 50, vision_steps: 10, ckpt_every: 400, precision: auto, workers: 2}
+  # Every kept checkpoint and raw features on props within, the same subsets and inits for all;
+  # the mean over steps (the small preset's validation choice) and its classifier recipe.
+  - notebook: 08_scaling.ipynb
+    needs: ["07_scaling_pretrain"]
+    parameters: {objectives: [gen, cmc], seeds: [100, 101, 102], steps: 3200,
+                 keep_steps: [0, 100, 200, 400, 800, 1600, 3200], control_seeds: [100, 101],
+                 batch_size: 8, seq_len: 50, vision_steps: 10, shots: [1, 5, 20], fewshot_seeds: 5,
+                 pooling: mean, classifier_steps: 300, lr: 0.001, classifier_batch_size: 64, patience: 3,
+                 slope_min_step: 100, workers: 2}

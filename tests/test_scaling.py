@@ -60,3 +60,103 @@ def test_runs_side_by_side_keep_their_checkpoints_and_the_control_its_flag(tmp_p
     a, b = (load_checkpoint(r.directory(tmp_path) / "ckpt-00000000.pt")["model"] for r in runs)
     assert all(bool((a[k] == b[k]).all()) for k in a)
     assert ps.run_all(runs, recipe, tmp_path, [0, 2], workers=1, report=lambda _: None) == got  # finished: at once
+
+
+# --------------------------------------------------------------------------
+# The score and its reading (docs/scaling.md).
+
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from cmtouch.evaluate import scaling  # noqa: E402
+
+STEPS = (0, 100, 200, 400, 800, 1600, 3200)
+
+
+def synthetic_results(slopes: dict[str, list[float]], noise: float = 0.0, seed: int = 0) -> pd.DataFrame:
+    """Tidy results whose accuracy grows by ``slope`` points per doubling from step 100 on, per arm and seed."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for shot in (1, 5):
+        for fs in range(3):
+            rows.append(dict(method="raw", shot=shot, seed=fs, accuracy=0.40, n_classes=48))
+            for arm, per_seed in slopes.items():
+                for p, b in enumerate(per_seed):
+                    for t in STEPS:
+                        gain = 0.0 if t == 0 else 0.02 + b / 100 * np.log2(t / 100)
+                        rows.append(dict(method=f"{arm}/props-seed{p}@{t}", shot=shot, seed=fs, n_classes=48,
+                                         accuracy=0.38 + gain + noise * rng.normal()))
+    return scaling.annotate(pd.DataFrame(rows))
+
+
+def test_run_table_pairs_each_checkpoint_with_its_step0_and_raw() -> None:
+    table = scaling.run_table(synthetic_results({"gen": [1.0]}))
+    row = table[(table["pretrain_step"] == 400)].iloc[0]
+    assert row["accuracy"] == pytest.approx(38 + 2 + 2) and row["delta0"] == pytest.approx(4)
+    assert row["delta_raw"] == pytest.approx(2)
+    assert table[table["pretrain_step"] == 0]["delta0"].abs().max() == 0
+
+
+def test_slopes_recover_the_points_per_doubling_and_the_rule_reads_them() -> None:
+    results = synthetic_results({"gen": [1.0, 1.2, 0.9], "cmc": [0.1, -0.1, 0.0], "gen-shuffled": [0.05, -0.05]})
+    per_run = scaling.slopes(scaling.run_table(results))
+    got = per_run.set_index(["arm", "pretrain_seed"])["slope"]
+    assert got["gen", 1] == pytest.approx(1.2) and got["cmc", 0] == pytest.approx(0.1)
+    v = scaling.verdicts(per_run).set_index("arm")
+    assert v.loc["gen", "slope_verdict"] == "grows with compute"
+    assert v.loc["cmc", "slope_verdict"] == "flat"
+    assert v.loc["gen", "delta0_verdict"] == "beats its random init"
+    assert v.loc["gen − gen-shuffled (slope)", "slope_verdict"] == "needs the pairing"
+    assert "pooled (gen + cmc)" in v.index
+
+
+def test_the_slope_rule_on_null_data_errs_at_its_nominal_rate() -> None:
+    """No growth, noisy cells: the rule says "grows" or "shrinks" in ~5 % of studies of 3 seeds."""
+    rng = np.random.default_rng(0)
+    steps = np.array(STEPS[1:], dtype=float)
+    words = []
+    for _ in range(2000):
+        seed_offsets = rng.normal(0, 2.0, size=(3, 1))  # a pretraining seed's level: cancels in the slope
+        delta0 = seed_offsets + rng.normal(0, 1.5, size=(3, steps.size))
+        words.append(scaling.slope_verdict(scaling.t_interval([scaling.ols_slope(steps, d) for d in delta0])))
+    wrong = np.mean([w in ("grows with compute", "shrinks with compute") for w in words])
+    assert 0.02 <= wrong <= 0.08, wrong
+
+
+def test_verdict_words() -> None:
+    assert scaling.slope_verdict(scaling.Interval(1, 0.2, 1.8, 3)) == "grows with compute"
+    assert scaling.slope_verdict(scaling.Interval(-1, -1.8, -0.2, 3)) == "shrinks with compute"
+    assert scaling.slope_verdict(scaling.Interval(0, -0.4, 0.45, 3)) == "flat"
+    assert scaling.slope_verdict(scaling.Interval(0, -0.6, 0.45, 3)) == "inconclusive"
+    assert scaling.level_verdict(scaling.Interval(1, 0.1, 2, 3), "raw") == "beats raw"
+
+
+def test_intervals_against_scipy() -> None:
+    from scipy import stats as sps
+
+    a, b = [1.0, 2.0, 4.0], [0.0, 0.5, -0.5, 1.0]
+    ci = scaling.t_interval(a)
+    ref = sps.t.interval(0.95, 2, loc=np.mean(a), scale=sps.sem(a))
+    assert (ci.low, ci.high) == pytest.approx(ref)
+    w = scaling.welch_interval(a, b)
+    res = sps.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)
+    assert (w.low, w.high) == pytest.approx((res.low, res.high))
+    assert scaling.ols_slope([100, 200, 400], [1.0, 2.0, 3.0]) == pytest.approx(1.0)
+
+
+def test_scoring_side_by_side_gives_the_numbers_of_one_process(tmp_path: Path) -> None:
+    from cmtouch.evaluate.fewshot import FewShotConfig
+    from cmtouch.evaluate.run import load_pool
+
+    tiny_dataset(tmp_path / "data" / "props", "props", per_class=4)
+    runs = ps.plan(["cmc"], [0], 2)
+    ps.run_all(runs, PretrainConfig(**TINY), tmp_path, [0, 2], workers=1, report=lambda _: None)
+    pool = load_pool(tmp_path / "data", "props")
+    feats = scaling.checkpoint_features(pool, runs, tmp_path, [0, 2], tmp_path / "cache", progress=False)
+    assert set(feats) == {"cmc/props-seed0@0", "cmc/props-seed0@2"}
+    config = FewShotConfig(steps=10, lr=1e-3, batch_size=8)
+    kw = dict(shots=[1, 2], seeds=2, config=config, report=lambda _: None)
+    one, two = scaling.score(pool, feats, workers=1, **kw), scaling.score(pool, feats, workers=2, **kw)
+    key = ["method", "shot", "seed"]
+    pd.testing.assert_frame_equal(one.sort_values(key, ignore_index=True), two.sort_values(key, ignore_index=True))
+    assert set(one["arm"]) == {"raw", "cmc"} and set(one["pretrain_step"]) == {-1, 0, 2}
