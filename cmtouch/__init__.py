@@ -7,3 +7,11 @@ data flow: ``sim`` → ``collect`` → ``data`` → ``models``/``objectives`` �
 """
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):  # noqa: ANN202 (lazy: `import cmtouch` stays free of torch)
+    if name == "load_pretrained":
+        from cmtouch.pretrained import load_pretrained
+
+        return load_pretrained
+    raise AttributeError(f"module 'cmtouch' has no attribute {name!r}")

@@ -160,3 +160,27 @@ def test_scoring_side_by_side_gives_the_numbers_of_one_process(tmp_path: Path) -
     key = ["method", "shot", "seed"]
     pd.testing.assert_frame_equal(one.sort_values(key, ignore_index=True), two.sort_values(key, ignore_index=True))
     assert set(one["arm"]) == {"raw", "cmc"} and set(one["pretrain_step"]) == {-1, 0, 2}
+
+
+def test_released_encoder_loads_in_one_line_and_matches_its_checkpoint(tmp_path: Path) -> None:
+    import torch
+
+    import cmtouch
+    from cmtouch.evaluate.run import load_frozen_encoder
+    from cmtouch.pretrained import export_touch_encoder
+
+    tiny_dataset(tmp_path / "data" / "props", "props")
+    (run,) = ps.plan(["gen"], [3], 2)
+    ps.run_all([run], PretrainConfig(**TINY), tmp_path, [0], workers=1, report=lambda _: None)
+    ckpt = run.directory(tmp_path) / "ckpt-00000002.pt"
+    released = export_touch_encoder(ckpt, tmp_path / "gen.pt", data={"dataset": "props"})
+    x = torch.randn(2, 5, 63)
+    module = cmtouch.load_pretrained(path=released)
+    assert torch.equal(module(x), load_frozen_encoder(ckpt)(x))
+    assert not any(p.requires_grad for p in module.parameters())
+    assert torch.load(released, weights_only=True)["config"]["seed"] == 3
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="bad.pt"):
+        cmtouch.load_pretrained(path=tmp_path / "bad.pt")
+    with pytest.raises(FileNotFoundError, match="PRESET=scaling"):
+        cmtouch.load_pretrained("gen", preset="no-such-preset")

@@ -171,6 +171,10 @@ class Interval:
     def __str__(self) -> str:
         return f"{self.mean:+.2f} [{self.low:+.2f}, {self.high:+.2f}] (n = {self.n})"
 
+    def level(self) -> str:
+        """The interval of a level (an accuracy), unsigned, one decimal."""
+        return f"{self.mean:.1f} [{self.low:.1f}, {self.high:.1f}]"
+
 
 def t_interval(values: Sequence[float], level: float = 0.95) -> Interval:
     """Mean and t interval (n − 1 df); one value gives an unbounded interval (no spread to estimate)."""
@@ -383,3 +387,75 @@ def plot_slopes(table: pd.DataFrame, per_run: pd.DataFrame, verdict_table: pd.Da
     ax.set_title("slopes (grey: ±0.5 'flat')", fontsize=8)
     fig.tight_layout()
     return save_figure(fig, stem)
+
+
+def release(results: pd.DataFrame, runs: Sequence[ScalingRun], root: str | Path, out_dir: str | os.PathLike[str], *,
+            objectives: Sequence[str] = ("gen", "cmc"), pooling: str = "mean") -> dict[str, Path]:
+    """Exports each objective's final touch encoder of its first seed (fixed before the run) with a model card.
+
+    Writes ``out_dir/pretrained/<objective>.pt`` (``cmtouch.pretrained``
+    format) and ``<objective>.md``: data, steps, seed, input statistics, the
+    few-shot accuracy of that checkpoint per shot with a t interval over the
+    few-shot seeds, the arm's spread over pretraining seeds, and the limits.
+    """
+    from cmtouch.data.dataset import resolve_dataset
+    from cmtouch.files import atomic_write_text
+    from cmtouch.pretrained import export_touch_encoder, read_released
+    from cmtouch.train import checkpoint_path
+
+    out: dict[str, Path] = {}
+    for objective in objectives:
+        mine = [r for r in runs if r.objective == objective and not r.shuffled and r.dataset == "props"]
+        if not mine:
+            continue
+        run = mine[0]
+        data = resolve_dataset(Path(root) / "data" / run.dataset).identity()
+        record_data: dict[str, Any] = {k: data[k] for k in ("dataset", "digest", "test_per_class") if k in data}
+        path = export_touch_encoder(checkpoint_path(run.directory(root), run.steps),
+                                    Path(out_dir) / "pretrained" / f"{objective}.pt", data=record_data)
+        card = model_card(run, read_released(path), results, pooling=pooling, arm_runs=len(mine))
+        atomic_write_text(path.with_suffix(".md"), card)
+        out[objective] = path
+    return out
+
+
+def model_card(run: ScalingRun, record: dict[str, Any], results: pd.DataFrame, *, pooling: str, arm_runs: int) -> str:
+    """The Markdown model card of a released encoder (numbers from ``results``, the study's own scoring)."""
+    cfg = record["config"]
+    r = results[np.isfinite(results["accuracy"])]
+    mine = r[r["method"] == method_name(run, run.steps)]
+    raw = r[r["arm"] == RAW]
+    step0 = r[r["method"] == method_name(run, 0)]
+    n_classes, n_test = int(mine["n_classes"].max()), int(mine["n_test"].max())
+    held_out = record["data"].get("test_per_class", "?")
+    share = compute_share(int(cfg["steps"]), int(cfg["batch_size"]), int(cfg["seq_len"]))
+    lines = [f"# {arm_label(run.objective)} touch encoder (props, {run.steps} steps, seed {run.seed})", "",
+             "Load it: `from cmtouch import load_pretrained; encoder = load_pretrained(\"" + run.objective + "\")` — "
+             "raw touch `[B, T, 63]` (`cmtouch.data.schema.touch_input`) → latents `[B, T, 128]`, input "
+             f"standardisation inside; episode feature = the {pooling} over steps.", "",
+             "## How it was made", "",
+             f"- Objective: {arm_label(run.objective)} (paper §3.2), the paper's init and learning rate.",
+             f"- Data: `{record['data'].get('dataset', run.dataset)}` training episodes of the scaling preset "
+             f"(all {n_classes} props; {held_out} episodes per class held out and never read); "
+             f"manifest digest `{str(record['data'].get('digest', '?'))[:16]}`.",
+             f"- Pretraining: {cfg['steps']} steps of {cfg['batch_size']} windows × {cfg['seq_len']} steps, "
+             f"{cfg['vision_steps']} vision frames a window, precision {cfg['precision']}, seed {cfg['seed']} "
+             f"(1/{1 / share:.0f} of the paper's touch steps). The released seed is the first of the study's seeds, fixed before any scoring.",
+             f"- Input statistics: per-channel mean / std of those training episodes (63 channels; std range "
+             f"{float(record['normalizer']['std'].min()):.3g}–{float(record['normalizer']['std'].max()):.3g}).", "",
+             f"## Measured (scaling preset, props within, {n_classes}-way, {n_test} test episodes)", "",
+             f"Mean accuracy (%) over {mine['seed'].nunique()} few-shot seeds (subsets and classifier inits) with a 95 % t interval over them; "
+             "the same subsets score raw features and this run's own untrained init (step 0).", "",
+             "| shots | this encoder | its step 0 | raw mean+max |", "| --- | --- | --- | --- |"]
+    for shot in sorted(int(k) for k in mine["shot"].unique()):
+        cells = [t_interval(100 * f[f["shot"] == shot]["accuracy"].to_numpy()).level() for f in (mine, step0, raw)]
+        lines.append(f"| {shot} | " + " | ".join(cells) + " |")
+    lines += ["", f"The arm's {arm_runs} pretraining seeds, and the slope of its gain over pretraining, are "
+              "in `figures/scaling/tables/scaling_verdicts.md`.", "",
+              "## Limits", "",
+              f"- 1/{1 / share:.0f} of the paper's pretraining touch steps, on simulated touch (MuJoCo Shadow Hand, this project's "
+              "props and exploration policy): not the paper's encoder, and not validated on other hands or sensors.",
+              f"- Few-shot numbers rest on one test split ({held_out} episodes per prop) and one classifier recipe "
+              "(MLP, ≤ 300 steps); they are this study's measurements, not the paper's.",
+              "- Only the touch encoder is released (the vision encoder and heads are not)."]
+    return "\n".join(lines) + "\n"
