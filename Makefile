@@ -21,12 +21,14 @@ $(shell mkdir -p .jupyter/data .jupyter/runtime .jupyter/config .jupyter/ipython
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml requirements.lock
+$(STAMP): pyproject.toml requirements.lock jupyter/overrides.json
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements.lock
 	$(PY) -m pip install --quiet --no-deps -e .
 	$(PY) -m ipykernel install --sys-prefix --name cmtouch --display-name "Python (cmtouch)"
+	@# The project's JupyterLab defaults (no "Jupyter news?" pop-up, no update check): lab/settings/overrides.json.
+	mkdir -p $(VENV)/share/jupyter/lab/settings && cp jupyter/overrides.json $(VENV)/share/jupyter/lab/settings/
 	@touch $(STAMP)
 
 # ruff (lint + import order; config in pyproject.toml) on the code and tests, mypy on the package.
