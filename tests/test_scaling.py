@@ -184,3 +184,30 @@ def test_released_encoder_loads_in_one_line_and_matches_its_checkpoint(tmp_path:
         cmtouch.load_pretrained(path=tmp_path / "bad.pt")
     with pytest.raises(FileNotFoundError, match="PRESET=scaling"):
         cmtouch.load_pretrained("gen", preset="no-such-preset")
+
+
+@pytest.mark.slow  # two papermill runs of tiny runs: ~1.5 min on 2 cores
+def test_notebooks_07_and_08_run_the_study_end_to_end_on_tiny_data(tmp_path: Path) -> None:
+    import json
+
+    import papermill as pm
+
+    from cmtouch import paths
+    from cmtouch.report.notebook_record import image_outputs, output_problems
+
+    tiny_dataset(tmp_path / "art" / "data" / "props", "props")
+    common = dict(artifacts_dir=str(tmp_path / "art"), out_dir=str(tmp_path / "fig"), steps=4, keep_steps=[0, 2, 4],
+                  seeds=[100], control_seeds=[100], seq_len=8, vision_steps=3, batch_size=2)
+    runs = {"07_scaling_pretrain.ipynb": dict(common, ycb_seeds=[]),
+            "08_scaling.ipynb": dict(common, shots=[1, 2], fewshot_seeds=2, classifier_steps=20, slope_min_step=1)}
+    for name, params in runs.items():
+        out = tmp_path / name
+        pm.execute_notebook(str(paths.ROOT / "notebooks" / name), str(out), parameters=params, kernel_name="cmtouch",
+                            cwd=str(paths.ROOT / "notebooks"), progress_bar=False)
+        nb = json.loads(out.read_text())
+        assert image_outputs(nb) and output_problems(nb) == [], (name, output_problems(nb))
+    verdicts = (tmp_path / "fig" / "tables" / "scaling_verdicts.md").read_text()
+    assert "gen − gen-shuffled (slope)" in verdicts and "pooled (gen + cmc)" in verdicts
+    for f in ("scaling_pretrain_loss.png", "scaling_accuracy.png", "scaling_slopes.png", "pretrained/gen.pt",
+              "pretrained/cmc.md"):
+        assert (tmp_path / "fig" / f).is_file(), f
