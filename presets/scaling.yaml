@@ -6,9 +6,12 @@ description: >
   (1 / 5 / 20 shots, 5 few-shot seeds) against raw features and the run's own step 0. Budgeted for
   the slower CPU kind (AMD, AVX2, fp32); the YCB arm does not fit beside it (docs/scaling.md).
 stages:
+  # Three collection processes on 2 cores: an episode's main thread waits on llvmpipe's render
+  # thread, so two processes leave ~0.6 of a core idle (measured with top); the bytes do not
+  # depend on the worker count (each episode's seed is its own).
   - name: 01_collection-props
     notebook: 01_collection.ipynb
-    parameters: {dataset: props, per_class: 30, test_per_class: 10, episode_steps: 200, workers: 2,
+    parameters: {dataset: props, per_class: 30, test_per_class: 10, episode_steps: 200, workers: 3,
                  compare_episodes: 1, informativeness_shots: "1,5,10,20", informativeness_steps: 300}
   # Two one-thread processes side by side: CM-GEN's step costs ~2.5x CMC's on this CPU, so the
   # costliest runs go first. 3200 steps of 8 x 50 = 1.3e6 touch steps, 1/750 of the paper's pretraining.
