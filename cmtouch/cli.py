@@ -42,7 +42,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cmtouch: unknown command {name!r}; valid: {', '.join(SUBCOMMANDS)}", file=sys.stderr)
         return 2
     module = importlib.import_module(SUBCOMMANDS[name][0])
-    return int(module.main(rest) or 0)
+    try:
+        return int(module.main(rest) or 0)
+    except OSError as e:  # a full disk or a read-only directory that a subcommand did not name itself
+        from cmtouch.files import os_error_line
+
+        print(f"cmtouch {name}: error: {os_error_line(e)}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

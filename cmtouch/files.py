@@ -13,6 +13,7 @@ it for its own file name).
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import io
 import json
@@ -37,6 +38,11 @@ TEMP_RE = re.compile(r"^\.(?P<name>.+)\.tmp-(?P<pid>\d+)-[0-9a-f]+$")
 STALE_TEMP_MIN_AGE = 60.0
 #: Temporaries older than this are removed even when their pid is alive (pid reuse).
 STALE_TEMP_MAX_AGE = 24 * 3600.0
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether ``pid`` may be a live process here (this one, someone else's, or an impossible pid: True)."""
+    return _pid_alive(pid)
 
 
 def _pid_alive(pid: int) -> bool:
@@ -134,11 +140,50 @@ def atomic_writer(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(err, OSError) and (err.filename is None or str(err.filename) == str(tmp)):
+            # A failed write(2) names no file, a failed open names the temporary: name the file meant.
+            raise OSError(err.errno, err.strerror or str(err), str(path)) from err
         raise
     fsync_dir(path.parent)
+
+
+#: errno values of a full disk or a file-size limit (``ulimit -f``).
+NO_SPACE_ERRNOS = frozenset({errno.ENOSPC, errno.EFBIG, errno.EDQUOT})
+#: errno values of a directory or file that may not be written.
+NO_PERMISSION_ERRNOS = frozenset({errno.EACCES, errno.EPERM, errno.EROFS})
+
+
+def os_error_hint(err: OSError, resume: str = "rerun to resume") -> str | None:
+    """What to do about a failed write: free space, or make the path writable (None: no hint)."""
+    if err.errno in NO_SPACE_ERRNOS:
+        return f"free space or raise the limit, then {resume}"
+    if err.errno in NO_PERMISSION_ERRNOS:
+        return f"make it writable or choose another directory, then {resume}"
+    return None
+
+
+def os_error_line(err: OSError, resume: str = "rerun to resume") -> str:
+    """One line for a failed file operation: the path, the cause and what to do.
+
+    Args:
+      err: the error (``filename`` names the path when known).
+      resume: what a rerun does, for the hint ("rerun the same command to resume").
+
+    Returns:
+      E.g. ``cannot write /d/ckpt-5.pt: File too large (the disk is full or a file-size limit is
+      reached); free space or raise the limit, then rerun to resume``.
+    """
+    where = f" {err.filename}" if err.filename else ""
+    cause = err.strerror or str(err)
+    hint = os_error_hint(err, resume)
+    if err.errno in NO_SPACE_ERRNOS:
+        return f"cannot write{where}: {cause} (the disk is full or a file-size limit is reached); {hint}"
+    if hint:
+        return f"cannot write{where}: {cause}; {hint}"
+    return f"cannot access{where}: {cause}"
 
 
 def sha256_file(path: str | os.PathLike[str]) -> str:

@@ -28,6 +28,7 @@ fine for tests and small files).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import gzip
 import hashlib
@@ -191,7 +192,10 @@ class RecordWriter:
             raise FileNotFoundError(f"directory of {self.path!r} does not exist")
         base = os.path.basename(self.path)
         self._tmp = os.path.join(directory, f".{base}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
-        self._file: BinaryIO | None = open(self._tmp, "xb")
+        try:
+            self._file: BinaryIO | None = open(self._tmp, "xb")
+        except OSError as e:
+            raise self._named(e) from e
         self._hash = hashlib.sha256()
         self.sha256: str | None = None
         self.count = 0
@@ -204,10 +208,17 @@ class RecordWriter:
         """
         if self._file is None:
             raise ValueError(f"writer for {self.path!r} is closed")
-        for chunk in _frame_parts(bytes(data)):
-            self._file.write(chunk)
-            self._hash.update(chunk)
+        try:
+            for chunk in _frame_parts(bytes(data)):
+                self._file.write(chunk)
+                self._hash.update(chunk)
+        except OSError as e:
+            raise self._named(e) from e
         self.count += 1
+
+    def _named(self, err: OSError) -> OSError:
+        """``err`` naming the destination (a failed write(2) names no file; the temporary means nothing)."""
+        return OSError(err.errno, err.strerror or str(err), self.path)
 
     def close(self) -> str:
         """Commits the file: flush, fsync, rename over ``path``.
@@ -221,10 +232,15 @@ class RecordWriter:
             return self.sha256
         f, self._file = self._file, None
         try:
-            f.flush()
-            os.fsync(f.fileno())
-        finally:
-            f.close()
+            try:
+                f.flush()
+                os.fsync(f.fileno())
+            finally:
+                f.close()
+        except OSError as e:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self._tmp)
+            raise self._named(e) from e
         os.replace(self._tmp, self.path)
         fsync_dir(os.path.dirname(os.path.abspath(self.path)))
         self.sha256 = self._hash.hexdigest()
@@ -233,12 +249,11 @@ class RecordWriter:
     def abort(self) -> None:
         """Discards everything written; ``path`` is left as it was."""
         if self._file is not None:
-            self._file.close()
-            self._file = None
-            try:
+            f, self._file = self._file, None
+            with contextlib.suppress(OSError):  # closing flushes: on a full disk that fails again
+                f.close()
+            with contextlib.suppress(FileNotFoundError):
                 os.unlink(self._tmp)
-            except FileNotFoundError:
-                pass
 
     def __enter__(self) -> RecordWriter:
         return self
