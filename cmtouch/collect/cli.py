@@ -103,6 +103,11 @@ def main(argv: list[str]) -> int:
     except (CollectError, ManifestError, ValueError) as e:  # ConfigMismatchError is a ValueError.
         print(f"cmtouch collect: error: {e}", file=sys.stderr)
         return 1
+    except OSError as e:  # a read-only --out, a full disk: the shards already committed stay listed and intact
+        from cmtouch.files import os_error_line
+
+        print(f"cmtouch collect: error: {os_error_line(e, 'rerun the same command to resume')}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("cmtouch collect: interrupted; rerun the same command to resume", file=sys.stderr)
         return 130

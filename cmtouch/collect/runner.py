@@ -64,6 +64,7 @@ from cmtouch.data.manifest import (
     ManifestError,
     ShardRecord,
     package_versions,
+    shard_path,
 )
 from cmtouch.data.tfrecord import RecordWriter, iter_records
 from cmtouch.files import sha256_file
@@ -486,8 +487,9 @@ class _ShardPlan:
 
 @contextlib.contextmanager
 def _directory_lock(out_dir: str) -> Iterator[None]:
-    # flock dies with its process (SIGKILL included): no stale lock to clean.
-    fd = os.open(os.path.join(out_dir, _LOCK_NAME), os.O_RDWR | os.O_CREAT, 0o644)
+    # flock dies with its process (SIGKILL included): no stale lock to clean. O_NOFOLLOW: a symlink
+    # planted as the lock never makes the collector create or open a file outside out_dir.
+    fd = os.open(os.path.join(out_dir, _LOCK_NAME), os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -546,7 +548,7 @@ def _clean_and_verify(manifest: Manifest, out_dir: str, dataset: str) -> None:
         if _TMP_RE.match(name) or (parsed is not None and parsed[0] == dataset and name not in manifest.shards):
             os.unlink(path)
     for name, shard in sorted(manifest.shards.items()):
-        path = os.path.join(out_dir, name)
+        path = shard_path(out_dir, name)  # never a file outside out_dir
         if not os.path.exists(path):
             raise ManifestError(f"{path}: listed in the manifest but missing; restore it or delete its entry "
                                 "from manifest.json to recollect it")
@@ -651,7 +653,7 @@ def _write_shard(config: CollectConfig, out_dir: str, manifest: Manifest, plan: 
     with RecordWriter(path) as writer:
         if old is not None:
             # Records are pure functions of their ids: copying = recomputing, for free.
-            for _path, _index, data in iter_records(os.path.join(out_dir, old.name)):
+            for _path, _index, data in iter_records(shard_path(out_dir, old.name)):
                 writer.write(data)
             if writer.count != old.count:
                 raise ManifestError(f"{old.name}: holds {writer.count} records, manifest says {old.count}")
@@ -677,7 +679,7 @@ def _write_shard(config: CollectConfig, out_dir: str, manifest: Manifest, plan: 
     if old is not None:
         # After the manifest stopped listing it: a crash before this leaves an
         # unlisted file that the next run removes.
-        os.unlink(os.path.join(out_dir, old.name))
+        os.unlink(shard_path(out_dir, old.name))
 
 
 def read_manifest(out_dir: str | os.PathLike[str]) -> Manifest:

@@ -47,7 +47,7 @@ from typing import Any
 
 from cmtouch.data import tfrecord
 from cmtouch.data.layout import HELD_OUT_RE, index_of
-from cmtouch.data.manifest import MANIFEST_NAME, Manifest, ManifestError, check_shard
+from cmtouch.data.manifest import MANIFEST_NAME, Manifest, ManifestError, check_shard, shard_path
 from cmtouch.data.schema import EPISODE_INDEX
 from cmtouch.files import sha256_file
 
@@ -163,6 +163,11 @@ class DatasetFiles:
         want = {"train": False, "test": True}.get(split)
 
         def select(path: str, index: int) -> bool:
+            if self.manifest is not None:
+                _class_id, start, end = self.shard_ranges[path]
+                if start + index >= end:  # extra records would repeat episodes of the next shard
+                    raise DatasetError(f"{path}: record {index} lies past the manifest's range k {start}–{end - 1} "
+                                       f"({end - start} records); the shard does not match its name")
             return want is None or self._is_test_record(path, index) == want
 
         for path, index, ep in tfrecord.iter_episodes(list(paths), select=select, with_location=True, **kwargs):
@@ -251,6 +256,10 @@ def _resolve_manifest(root: Path, *, verify: bool, allow_incomplete: bool) -> Da
     except ManifestError as e:
         raise DatasetError(str(e)) from None
     assert manifest is not None
+    try:
+        manifest.check_complete(str(path))
+    except ManifestError as e:
+        raise DatasetError(str(e)) from None
     if not manifest.complete and not allow_incomplete:
         have = manifest.counts_per_class()
         asked = sum(manifest.requested.values())
@@ -262,8 +271,8 @@ def _resolve_manifest(root: Path, *, verify: bool, allow_incomplete: bool) -> Da
     tpc = int(manifest.identity.get("test_per_class", 0))
     train, test, ranges = [], [], {}
     for name, rec in sorted(manifest.shards.items()):
-        shard = str(root / name)
         try:
+            shard = shard_path(root, name)  # a plain name of root, no symlink out of it
             check_shard(shard, rec, verify=False)  # exists, listed size (a zero-length file fails here)
             if verify and _sha256_cached(shard) != rec.sha256:
                 raise ManifestError(f"{shard}: contents differ from the manifest's sha256 (modified or corrupt)")

@@ -22,7 +22,9 @@ Layout of the JSON (keys sorted)::
     requested     class id → episodes per class asked for so far (max)
     complete      every requested episode is on disk
     shards        name → {class_id, start, end, count, sha256, bytes,
-                  poses, unstable_attempts, retried, contact_steps, steps}
+                  poses, unstable_attempts, retried, contact_steps, steps};
+                  each name a plain file name of the directory (no path, no
+                  symlink out of it), the ranges of a class disjoint
     counts        episodes, per_class, per_class_pose (derived from shards)
     instability   unstable attempts, retried episodes (derived from shards)
     policy        the policy name
@@ -57,6 +59,7 @@ __all__ = [
     "check_shard",
     "machine_info",
     "package_versions",
+    "shard_path",
 ]
 
 
@@ -117,6 +120,41 @@ def package_versions() -> dict[str, str | None]:
             out[name] = None
     out.update(machine_info())
     return out
+
+
+def _plain_name_problem(name: str) -> str | None:
+    """Why ``name`` is not a plain file name of its directory (None: it is one)."""
+    if not name or name in (".", ".."):
+        return "empty or a directory reference"
+    if os.path.isabs(name) or "/" in name or "\\" in name or (os.altsep and os.altsep in name):
+        return "a path, not a file name of the directory"
+    return None
+
+
+def shard_path(root: str | os.PathLike[str], name: str) -> str:
+    """The path of the listed shard ``name``, confined to the collection directory ``root``.
+
+    A manifest names its shards by plain file names (:meth:`Manifest.from_json`
+    refuses anything else); a symlink among them that leads out of ``root`` is
+    refused here, so no reader reads, and no collector replaces or deletes, a
+    file outside the directory.
+
+    Raises:
+      ManifestError: ``name`` is not a plain name, or it is a symlink whose
+        target lies outside ``root`` (the message names both).
+    """
+    root = os.fspath(root)
+    problem = _plain_name_problem(name)
+    if problem:
+        raise ManifestError(f"{os.path.join(root, MANIFEST_NAME)}: shard {name!r} is {problem}; a manifest lists "
+                            "only files of its own directory")
+    path = os.path.join(root, name)
+    if os.path.islink(path):
+        target = os.path.realpath(path)
+        if os.path.dirname(target) != os.path.realpath(root):
+            raise ManifestError(f"{path}: a symlink to {target}, outside the collection directory {root}; "
+                                "copy the file into the directory or remove it and its manifest entry")
+    return path
 
 
 def check_shard(path: str | os.PathLike[str], record: ShardRecord, verify: bool = True) -> None:
@@ -370,9 +408,13 @@ class Manifest:
         try:
             shards = {n: ShardRecord.from_json(s) for n, s in d["shards"].items()}
             for n, s in shards.items():
+                problem = _plain_name_problem(str(n))
+                if problem:
+                    raise ManifestError(f"{path}: shard {n!r} is {problem}; a manifest lists only files of its "
+                                        "own directory")
                 if n != s.name or layout.parse_shard_name(n) != (d["identity"]["dataset"], s.class_id, s.start, s.end):
                     raise ValueError(f"shard entry {n!r} does not match its fields")
-            return cls(
+            manifest = cls(
                 identity=dict(d["identity"]),
                 env=dict(d["env"]),
                 versions=dict(d["versions"]),
@@ -382,7 +424,66 @@ class Manifest:
                 complete=bool(d.get("complete", False)),
             )
         except (KeyError, TypeError, ValueError) as e:
+            if isinstance(e, ManifestError):
+                raise
             raise ManifestError(f"{path}: invalid manifest: {type(e).__name__}: {e}") from None
+        manifest.check_ranges(path)
+        return manifest
+
+    def check_ranges(self, path: str = MANIFEST_NAME) -> None:
+        """Refuses shards that overlap.
+
+        Each episode of a class lives in exactly one shard: the ``[start, end)``
+        ranges of one class are disjoint (an overlap would read its episodes
+        twice, in pretraining and in the few-shot pools).
+
+        Args:
+          path: the manifest, for the message.
+
+        Raises:
+          ManifestError: naming both shards.
+        """
+        by_class: dict[int, list[ShardRecord]] = {}
+        for rec in self.shards.values():
+            if not 0 <= rec.start < rec.end:
+                raise ManifestError(f"{path}: shard {rec.name}: empty or negative range [{rec.start}, {rec.end})")
+            by_class.setdefault(rec.class_id, []).append(rec)
+        for class_id, recs in by_class.items():
+            recs.sort(key=lambda r: (r.start, r.end))
+            for prev, rec in zip(recs, recs[1:]):
+                if rec.start < prev.end:
+                    raise ManifestError(
+                        f"{path}: shards {prev.name} and {rec.name} overlap (class {class_id}, k {rec.start}–"
+                        f"{min(prev.end, rec.end) - 1} in both): an episode would be read twice; remove the "
+                        "entry that does not belong")
+
+    def contiguous_counts(self) -> dict[int, int]:
+        """Class id → how many of its first episodes (``k = 0, 1, …``) are on disk without a gap."""
+        reach: dict[int, int] = {}
+        for rec in sorted(self.shards.values(), key=lambda r: (r.class_id, r.start)):
+            if rec.start == reach.get(rec.class_id, 0):
+                reach[rec.class_id] = rec.end
+        return reach
+
+    def check_complete(self, path: str = MANIFEST_NAME) -> None:
+        """Refuses ``complete: true`` when a class lacks some of its ``k < requested`` episodes.
+
+        Readers call it (a reader takes the flag on trust otherwise); the
+        collector recomputes the flag itself, so it can finish a directory
+        whose flag is wrong.
+
+        Raises:
+          ManifestError: naming the first class short and the counts.
+        """
+        if self.complete:
+            covered = self.contiguous_counts()
+            short = sorted((c, covered.get(c, 0), n) for c, n in self.requested.items() if covered.get(c, 0) < n)
+            if short:
+                c, have, n = short[0]
+                raise ManifestError(
+                    f"{path}: says complete: true, but class {c} has only its first {have} of {n} requested "
+                    f"episodes on disk{f' ({len(short)} classes short)' if len(short) > 1 else ''}; rerun the "
+                    "collection to finish it")
 
     def write(self, out_dir: str | os.PathLike[str]) -> str:
         """Writes ``out_dir/manifest.json`` atomically; returns its path."""
