@@ -35,6 +35,7 @@ import contextlib
 import csv
 import dataclasses
 import io
+import math
 import os
 import queue
 import random
@@ -70,6 +71,13 @@ CHECKPOINT_FORMAT = "cmtouch.pretrain/1"
 _RESUMABLE_CHANGES = frozenset({"steps", "ckpt_every", "device", "num_threads", "prefetch", "out_dir", "data_dir",
                                 "keep_checkpoints", "keep_steps"})
 _STREAM_BATCH, _STREAM_PAIRS, _STREAM_DERANGEMENT = 1, 2, 3
+
+
+class DivergedError(FloatingPointError):
+    """Training produced a non-finite loss or non-finite weights; nothing of it was checkpointed.
+
+    The message names the step and the last good checkpoint, which stays the resume point.
+    """
 
 
 def _f(default: Any, help_: str) -> Any:
@@ -139,7 +147,7 @@ class PretrainConfig:
             (re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is not None, f"device must be auto, cpu, cuda or cuda:N, got {self.device!r}"),
             (self.touch_hidden[-1] == self.latent_dim if self.touch_hidden else False,
              f"touch_hidden must end with latent_dim={self.latent_dim}, got {self.touch_hidden}"),
-            (self.lr is None or self.lr > 0, f"lr must be positive, got {self.lr}"),
+            (self.lr is None or (math.isfinite(self.lr) and self.lr > 0), f"lr must be a finite positive number, got {self.lr}"),
             (self.objective != "gen" or self.image_size == 2 * 2 ** len(self.decoder_channels),
              f"the gen decoder makes {2 * 2 ** len(self.decoder_channels)}-pixel frames, image_size is {self.image_size}"),
             (self.objective != "tcn" or self.k >= 2, "tcn needs vision_steps >= 2 (negatives come from the sampled steps)"),
@@ -753,6 +761,7 @@ def pretrain(
     if episodes is None and config.data_dir is None:
         raise ValueError("pretrain: pass episodes or set config.data_dir")
     identity = run_identity(config, verify)
+    created = not out.exists()
     _check_writable(out)
     lock = _out_dir_lock(out).acquire() if main_rank else None
     try:
@@ -760,9 +769,25 @@ def pretrain(
             lock = _prepare_out_dir(lock, out, config, identity, resume=resume, on_config_change=on_config_change)
         return _pretrain_locked(config, episodes, out, identity, resume=resume, progress=progress, verify=verify,
                                 distributed=distributed)
+    except BaseException:
+        if lock is not None and created:
+            lock.release()
+            _remove_if_only_lock(out, lock.path.name)
+        raise
     finally:
         if lock is not None:
             lock.release()
+
+
+def _remove_if_only_lock(out: Path, lock_name: str) -> None:
+    """Removes ``out`` when this failed run created it and left nothing but its lock file
+    (data that fails only when decoded, a divergence before the first checkpoint): no empty run directory."""
+    try:
+        if {p.name for p in out.iterdir()} <= {lock_name}:
+            (out / lock_name).unlink(missing_ok=True)
+            out.rmdir()
+    except OSError:
+        pass  # someone else's file appeared, or it went: leave what is there
 
 
 def _out_dir_lock(out: Path) -> DirectoryLock:
@@ -881,6 +906,7 @@ class _Run:
         self.device, self.dist_info = device, dist_info
         self.is_main = dist_info.rank == 0  # the rank that writes checkpoints and the loss curve
         self.precision = resolve_precision(config.precision, device)
+        self._checked = 0  # losses of state.history already checked finite (restored ones were, when written)
 
     def restore(self, source: EpisodeBatches, latest: Path | None) -> _TrainingState:
         """The state to train from: the checkpoint ``latest`` (checked against this run), or a fresh
@@ -904,12 +930,14 @@ class _Run:
             state.step = int(ckpt["step"])
             state.elapsed = float(ckpt["elapsed"])
             state.history = [(int(r[0]), float(r[1]), float(r[2])) for r in ckpt["history"].tolist()]
+            self._checked = len(state.history)
         return state
 
     def save(self, state: _TrainingState, step: int) -> None:
         """Checkpoints ``state`` at ``step``: every rank flushes its losses, rank 0 writes the checkpoint
         (atomically) and ``loss.csv``, and drops periodic checkpoints beyond ``keep_checkpoints``."""
         state.flush()
+        self._check_finite(state, step)  # every rank: the weights are the same on all of them
         if not self.is_main:
             return
         config = self.config
@@ -935,6 +963,29 @@ class _Run:
             with contextlib.suppress(FileNotFoundError):
                 p.unlink()
 
+    def _check_finite(self, state: _TrainingState, step: int) -> None:
+        """Raises :class:`DivergedError` unless the flushed losses since the last check and the weights are finite.
+
+        Called before a checkpoint is written, so that none holds a NaN (a resumed run would carry it on).
+        """
+        losses = state.history[self._checked:]
+        bad = next((int(s) for s, loss, _ in losses if not math.isfinite(loss)), None)
+        if bad is not None:
+            self._diverged(f"loss is {next(v for s, v, _ in losses if s == bad)} at step {bad}")
+        params = [t for t in state.model.state_dict().values() if t.is_floating_point()]
+        if params and not bool(torch.stack([torch.isfinite(t).all() for t in params]).all()):
+            self._diverged(f"the weights are not finite after step {step} (loss {losses[-1][1] if losses else 'n/a'})")
+        self._checked = len(state.history)
+
+    def _diverged(self, what: str) -> None:
+        """Raises :class:`DivergedError`: what happened, and the checkpoint a rerun resumes from."""
+        good = list_checkpoints(self.out)
+        where = (f"the last good checkpoint {good[-1][1]} stays the resume point" if good
+                 else "no checkpoint was written, so a rerun starts from step 0")
+        raise DivergedError(f"pretrain: training diverged ({self.config.objective}, lr {self.config.learning_rate:g}): "
+                            f"{what}; nothing of it was checkpointed; {where}; to train with a lower --lr use "
+                            "another --out")
+
     def _saves_at(self, step: int) -> bool:
         config = self.config
         return step == config.steps or step in config.keep_steps or bool(config.ckpt_every and step % config.ckpt_every == 0)
@@ -943,7 +994,8 @@ class _Run:
         """Trains ``state`` from its step to ``config.steps``, checkpointing on the way.
 
         Raises:
-          FloatingPointError: the loss is not finite (checked every 10 steps: a host sync).
+          DivergedError: the loss or the weights are not finite (the loss is checked every 10 steps, a host
+            sync, and both before every checkpoint); the message names the step and the last good checkpoint.
         """
         from tqdm.auto import tqdm
 
@@ -970,7 +1022,12 @@ class _Run:
                     loss = train_model(touch, v_steps, frames, _pair_generator(config.seed, rank, step))
                 state.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                state.optimizer.step()
+                try:
+                    state.optimizer.step()
+                except RuntimeError as e:  # Adam's step (10 × lr at step 1) beyond the float32 range
+                    if "overflow" not in str(e):
+                        raise
+                    self._diverged(f"the optimizer step overflowed the weights' float32 at step {step} ({e})")
                 state.step = step
                 elapsed_now = state.elapsed + time.perf_counter() - t0
                 state.pending.append((step, loss.detach().float(), elapsed_now))
@@ -978,7 +1035,8 @@ class _Run:
                 if step % 10 == 0 or step == config.steps:  # a host sync, so not every step
                     value = loss.item()
                     if not np.isfinite(value):
-                        raise FloatingPointError(f"pretrain: loss is {value} at step {step} ({config.objective})")
+                        state.flush()
+                        self._check_finite(state, step)  # names the first step whose loss was not finite
                     bar.set_postfix(loss=f"{value:.4f}")
                 if self._saves_at(step):
                     state.elapsed, t0 = elapsed_now, time.perf_counter()
@@ -1073,6 +1131,15 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, argparse.ArgumentTypeError, LockedError) as e:
         print(f"cmtouch pretrain: error: {e}", file=sys.stderr, flush=True)
         return 2
+    except DivergedError as e:
+        print(f"cmtouch pretrain: error: {str(e).removeprefix('pretrain: ')}", file=sys.stderr, flush=True)
+        return 1
+    except OSError as e:  # a full disk: checkpoints are written atomically, the last complete one is intact
+        from cmtouch.files import os_error_line
+
+        print(f"cmtouch pretrain: error: {os_error_line(e, 'rerun the same command to resume')}", file=sys.stderr,
+              flush=True)
+        return 1
     print(path)
     return 0
 
