@@ -417,19 +417,36 @@ def main(argv: list[str] | None = None) -> int:
         rerun_figures, rerun_artifacts = _layout(args.compare_only, args.preset)
     else:
         from cmtouch import pipeline
+        from cmtouch.files import os_error_line
+        from cmtouch.locks import LockedError
 
         work = args.work
-        if work is None:
-            work = Path(tempfile.mkdtemp(prefix=f"cmtouch-verify-{args.preset}-"))
-            cleanup = None if args.keep else work
-        work.mkdir(parents=True, exist_ok=True)
-        print(f"verify: rerunning preset {args.preset!r} into {work}", flush=True)
         try:
-            pipeline.run(args.preset, runs_dir=work / "runs", figures_dir=work / "figures",
-                         artifacts_dir=work / "artifacts")
-        except BaseException:
-            print(f"verify: the rerun failed; its notebooks are in {work / 'runs'}", file=sys.stderr)
-            raise
+            if work is None:
+                work = Path(tempfile.mkdtemp(prefix=f"cmtouch-verify-{args.preset}-"))
+                cleanup = None if args.keep else work
+            work.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            err.filename = err.filename or str(work or tempfile.gettempdir())
+            print(f"verify: {os_error_line(err, 'rerun (TMPDIR sets where the rerun goes)')}", file=sys.stderr)
+            return 1
+        print(f"verify: rerunning preset {args.preset!r} into {work}", flush=True)
+        # One line for every way the rerun can end early; its directory is kept, to look into or resume
+        # (python -m cmtouch.report.verify --work DIR reruns into it, resuming).
+        resume = f"rerun with --work {work} to resume"
+        try:
+            with pipeline.interruptible():
+                pipeline.run(args.preset, runs_dir=work / "runs", figures_dir=work / "figures",
+                             artifacts_dir=work / "artifacts")
+        except (pipeline.PipelineError, LockedError) as err:
+            print(f"verify: the rerun failed: {err}; its notebooks are in {work / 'runs'}; {resume}", file=sys.stderr)
+            return 1
+        except OSError as err:
+            print(f"verify: the rerun failed: {os_error_line(err, resume)}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt:
+            print(f"verify: interrupted; {resume}", file=sys.stderr)
+            return 130
         rerun_figures, rerun_artifacts = work / "figures", work / "artifacts"
 
     print(f"verify: reference {reference}" + (f" (+ {ref_artifacts})" if ref_artifacts else "")
