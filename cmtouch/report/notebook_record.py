@@ -10,7 +10,12 @@ pictures), cleaned for reading and for git:
 * widget views (which need a live kernel) and their saved state are dropped,
   as are per-cell timing metadata (they would change every run);
 * images stay; if the record exceeds ``max_total_mb``, the largest PNGs are
-  downscaled until it fits, and a record that still does not fit is an error.
+  downscaled until it fits, and a record that still does not fit is an error;
+* paths are the repository's, not the writing machine's: the injected
+  ``artifacts_dir`` / ``out_dir`` (and every output line that names them or
+  the checkout they ran in) become relative to the repository, or the
+  preset's defaults (``artifacts/<preset>``, ``figures/<preset>``) when they
+  lay outside it, so the record names no directory a reader does not have.
 
 An ``index.md`` beside them lists each notebook with its size, image count and
 run time. Only files this function writes are replaced or removed there.
@@ -25,13 +30,14 @@ import base64
 import copy
 import io
 import json
+import os
 import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from cmtouch.files import atomic_write_text
-from cmtouch.paths import figures_dir
+from cmtouch.paths import ROOT, figures_dir
 from cmtouch.paths import runs_dir as default_runs_dir
 
 WIDGET_VIEW = "application/vnd.jupyter.widget-view+json"
@@ -111,9 +117,72 @@ def clean_outputs(outputs: list[dict], max_stream_lines: int = 40) -> list[dict]
     return cleaned
 
 
-def clean_notebook(nb: dict, max_stream_lines: int = 40) -> dict:
-    """A copy of an executed notebook, cleaned for reading (see the module's docstring)."""
+def path_substitutions(nb: dict, preset: str | None) -> dict[str, str]:
+    """Absolute path prefix → what the record shows instead (see the module's docstring).
+
+    From the injected parameters: ``artifacts_dir`` and ``out_dir`` relative
+    to the repository when under it, else the preset's defaults; the checkout
+    they ran in (the directory above ``figures/<preset>``), and this
+    repository, become the empty prefix.
+    """
+    meta = nb.get("metadata", {}).get("papermill")
+    params = meta.get("parameters", {}) if isinstance(meta, dict) else {}
+    preset = preset or params.get("preset")
+    subs: dict[str, str] = {str(ROOT) + os.sep: ""}
+    defaults = {"artifacts_dir": f"artifacts/{preset}", "out_dir": f"figures/{preset}"}
+    for key, default in defaults.items():
+        value = params.get(key) if isinstance(params, dict) else None
+        if not (isinstance(value, str) and os.path.isabs(value)) or not preset:
+            continue
+        value = value.rstrip("/")
+        inside = value == str(ROOT) or value.startswith(str(ROOT) + os.sep)
+        subs[value] = os.path.relpath(value, ROOT) if inside else default
+        if value.endswith("/" + default):  # the checkout (or rerun directory) the stage ran in
+            subs.setdefault(value[: -len(default)], "")
+    return subs
+
+
+def _substitute(text: str, subs: dict[str, str]) -> str:
+    for old in sorted(subs, key=len, reverse=True):  # the longest prefix first
+        text = text.replace(old, subs[old])
+    return text
+
+
+def make_portable(nb: dict, preset: str | None = None) -> dict:
+    """A copy of ``nb`` whose injected parameters and outputs name no absolute path of the writing machine."""
     nb = copy.deepcopy(nb)
+    subs = path_substitutions(nb, preset)
+
+    def fix(value):
+        if isinstance(value, str):
+            return _substitute(value, subs)
+        if isinstance(value, list):
+            return [fix(v) for v in value]
+        if isinstance(value, dict):
+            return {k: fix(v) for k, v in value.items()}
+        return value
+
+    meta = nb.get("metadata", {}).get("papermill")
+    if isinstance(meta, dict) and isinstance(meta.get("parameters"), dict):
+        meta["parameters"] = fix(meta["parameters"])
+    for cell in nb.get("cells", []):
+        if "injected-parameters" in cell.get("metadata", {}).get("tags", []):
+            cell["source"] = fix(cell.get("source", ""))
+        for out in cell.get("outputs", []):
+            for key in ("text", "evalue", "traceback"):
+                if key in out:
+                    out[key] = fix(out[key])
+            data = out.get("data")
+            if isinstance(data, dict):
+                for mime in ("text/plain", "text/html", "text/markdown"):
+                    if mime in data:
+                        data[mime] = fix(data[mime])
+    return nb
+
+
+def clean_notebook(nb: dict, max_stream_lines: int = 40, preset: str | None = None) -> dict:
+    """A copy of an executed notebook, cleaned for reading (see the module's docstring)."""
+    nb = make_portable(nb, preset)
     nb.get("metadata", {}).pop("widgets", None)
     for cell in nb.get("cells", []):
         meta = cell.get("metadata", {})
@@ -249,7 +318,8 @@ def export_record(preset: str, runs_dir: str | Path | None = None, dest: str | P
     sources = _stage_order(runs)
     if not sources:
         raise FileNotFoundError(f"no executed notebooks in {runs}")
-    cleaned = {p.name: clean_notebook(json.loads(p.read_text(encoding="utf-8")), max_stream_lines) for p in sources}
+    cleaned = {p.name: clean_notebook(json.loads(p.read_text(encoding="utf-8")), max_stream_lines, preset)
+               for p in sources}
     budget = int(max_total_mb * 1e6)
     texts = _fit(cleaned, budget if not html else budget // 2)
     out.mkdir(parents=True, exist_ok=True)
