@@ -6,6 +6,9 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PRESET ?= small
+# User values reach the commands through the environment ("$$PRESET"), never pasted into the shell
+# line: a path with spaces, quotes or ';' stays one argument, and no value runs as a command.
+export PRESET DRY_RUN COMPARE_ONLY KEEP
 
 # Keep Jupyter/matplotlib state inside the repo (no writes to $HOME).
 export JUPYTER_DATA_DIR := $(CURDIR)/.jupyter/data
@@ -44,14 +47,15 @@ test-fast: install
 
 # DRY_RUN=1: list each stage as cached or 'would run: <why>' without starting a kernel.
 reproduce: install
-	$(PY) -m cmtouch.pipeline --preset '$(PRESET)'$(if $(filter 1 yes true,$(DRY_RUN)), --dry-run)
+	$(PY) -m cmtouch.pipeline --preset "$$PRESET" $$(case "$$DRY_RUN" in (1|yes|true) echo --dry-run;; esac)
 
 # Rerun PRESET into a temporary directory and compare its tables with the committed figures/$(PRESET)/
 # (tolerances: cmtouch/report/verify.py); exit 1 on a mismatch. COMPARE_ONLY=DIR compares an existing rerun;
 # KEEP=1 keeps the rerun's directory on success too (it is always kept on a mismatch).
 .PHONY: verify
 verify: install
-	$(PY) -m cmtouch.report.verify --preset '$(PRESET)'$(if $(COMPARE_ONLY), --compare-only '$(COMPARE_ONLY)')$(if $(filter 1 yes true,$(KEEP)), --keep)
+	$(PY) -m cmtouch.report.verify --preset "$$PRESET" $${COMPARE_ONLY:+--compare-only "$$COMPARE_ONLY"} \
+	  $$(case "$$KEEP" in (1|yes|true) echo --keep;; esac)
 
 # JupyterLab on notebooks/ (the kernel runs there; the notebooks resolve every path against the repo root).
 lab: install
@@ -64,7 +68,7 @@ lab-check: install
 
 # Copy runs/$(PRESET)/*.ipynb (executed) into figures/$(PRESET)/notebooks/, the committed record.
 record: install
-	$(PY) -m cmtouch.report.notebook_record --preset $(PRESET)
+	$(PY) -m cmtouch.report.notebook_record --preset "$$PRESET"
 
 bench: install
 	$(PY) benchmarks/sim_throughput.py
