@@ -1,12 +1,14 @@
-"""The pipeline's kernels: a real papermill run of a one-cell notebook through pipeline.run."""
+"""The pipeline's kernels: a real papermill run through pipeline.run; signals end it cleanly."""
 
 from __future__ import annotations
 
 import os
+import signal
 import tempfile
 from pathlib import Path
 
 import nbformat
+import pytest
 
 from cmtouch import pipeline
 
@@ -35,3 +37,73 @@ def test_stage_kernels_use_local_sockets_and_leave_nothing_behind(tmp_path, monk
     err = capfd.readouterr().err
     assert "without encryption" not in err   # ipykernel's warning for TCP kernels
     assert set(Path(tempfile.gettempdir()).glob(mine)) == before   # sockets removed
+
+
+SLEEPER = '''
+import sys
+from pathlib import Path
+
+import nbformat
+
+from cmtouch import pipeline
+
+d = Path(sys.argv[1])
+notebooks, presets = d / "notebooks", d / "presets"
+notebooks.mkdir()
+presets.mkdir()
+nb = nbformat.v4.new_notebook(metadata={"kernelspec": {"name": "cmtouch", "language": "python",
+                                                       "display_name": "Python (cmtouch)"}})
+nb.cells = [nbformat.v4.new_code_cell("started = ''", metadata={"tags": ["parameters"]}),
+            nbformat.v4.new_code_cell(
+                "import os, time\\nfrom pathlib import Path\\nfrom ipykernel.connect import get_connection_file\\n"
+                "Path(started + '.tmp').write_text(f'{os.getpid()} {get_connection_file()}')\\n"
+                "os.replace(started + '.tmp', started)\\ntime.sleep(120)")]
+nbformat.write(nb, notebooks / "sleeper.ipynb")
+(presets / "p.yaml").write_text(f"stages:\\n  - notebook: sleeper.ipynb\\n    parameters: {{started: '{d / 'started'}'}}\\n")
+pipeline.NOTEBOOKS, pipeline.PRESETS = notebooks, presets
+sys.exit(pipeline.main(["--preset", "p", "--runs-dir", str(d / "runs"), "--figures-dir", str(d / "fig"),
+                        "--artifacts-dir", str(d / "art")]))
+'''
+
+
+@pytest.mark.slow  # a kernel started and killed (~8 s each)
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_ends_the_pipeline_in_one_line_and_leaves_no_kernel_socket_or_record(tmp_path, signum):
+    import subprocess
+    import sys
+    import time
+
+    root = Path(__file__).resolve().parent.parent
+    (tmp_path / "sleeper.py").write_text(SLEEPER)
+    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, str(tmp_path / "sleeper.py"), str(tmp_path)], cwd=root, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    started = tmp_path / "started"
+    try:
+        deadline = time.monotonic() + 600  # a kernel starts in seconds; a starved CPU takes minutes
+        while not started.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert started.exists(), proc.communicate(timeout=60)
+        kernel_pid, connection_file = started.read_text().split(" ", 1)
+        # Ctrl-C reaches the terminal's whole process group (the kernel has a session of its own);
+        # SIGTERM (kill, a CI timeout) the pipeline alone.
+        if signum == signal.SIGINT:
+            os.killpg(proc.pid, signum)
+        else:
+            proc.send_signal(signum)
+        out, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 128 + signum
+    assert err == "interrupted; rerun to resume at the first stage without a record\n", err  # no kernel traceback
+    gone = time.monotonic() + 60
+    while Path(f"/proc/{kernel_pid}").exists() and time.monotonic() < gone:
+        time.sleep(0.1)
+    assert not Path(f"/proc/{kernel_pid}").exists(), "the kernel outlived the pipeline"
+    assert not Path(connection_file).exists()
+    assert not list(Path(tempfile.gettempdir()).glob(f"cmtouch-kernel-{proc.pid}-*"))  # its sockets removed
+    records = tmp_path / "runs" / ".stages"
+    assert not (records / "sleeper.json").exists() and (records / "sleeper.running").exists()
+    assert not [p for p in (tmp_path / "runs").rglob("*") if ".tmp-" in p.name]

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
 import pytest
 
 from cmtouch import pipeline, source
+from cmtouch.files import sha256_file
 
 PRESET = """stages:
   - notebook: 00_environment.ipynb
@@ -155,3 +157,149 @@ def test_library_digest_of_the_real_package_is_stable_and_sees_the_source():
     assert "cmtouch/objectives/cmc.py" in files and "cmtouch/sim/env.py" in files and "requirements.lock" in files
     assert not any("__pycache__" in p or p.endswith(".pyc") for p in files)
     assert source.library_digest(files) == source.library_digest()
+
+
+# --------------------------------------------------------------------------
+# Issue 20: a record lists its stage's outputs with digests; it is removed when a rerun starts.
+
+
+def _writing_execute(calls, writes=None, fail=None):
+    """A papermill that writes the notebook and, per stage, a figure and an artifact (``writes`` adds more)."""
+    import papermill as pm
+
+    def execute(src, out, parameters=None, **kw):
+        name = Path(out).stem
+        calls.append(name)
+        Path(out).write_text(json.dumps({"parameters": parameters}))
+        figures, artifacts = Path(parameters["out_dir"]), Path(parameters.get("artifacts_dir") or parameters["out_dir"])
+        figures.mkdir(parents=True, exist_ok=True)
+        (figures / f"{name}.csv").write_text(f"table of {name}\n")
+        (artifacts / name).mkdir(parents=True, exist_ok=True)
+        (artifacts / name / "ckpt.pt").write_bytes(name.encode() * 100)
+        (artifacts / name / ".lock").write_text("not an output")
+        for rel, text in (writes or {}).get(name, {}).items():
+            (figures / rel).write_text(text)
+        if fail and name in fail:
+            raise fail[name]
+
+    pm.execute_notebook = execute  # the env fixture's monkeypatch restores the original
+    return execute
+
+
+def test_a_record_lists_its_outputs_and_a_missing_or_changed_one_reruns_the_stage(env):
+    repo, calls, dirs = env
+    _writing_execute(calls)
+    assert pipeline.run("p", **dirs) == ALL
+    record = json.loads((dirs["runs_dir"] / ".stages" / "02_pretraining-l3.json").read_text())
+    assert set(record["outputs"]) == {"runs/02_pretraining-l3.ipynb", "figures/02_pretraining-l3.csv",
+                                      "artifacts/02_pretraining-l3/ckpt.pt"}  # dot-files are not outputs
+    assert record["outputs"]["figures/02_pretraining-l3.csv"]["sha256"] == sha256_file(
+        dirs["figures_dir"] / "02_pretraining-l3.csv")
+    ckpt = dirs["artifacts_dir"] / "02_pretraining-l3" / "ckpt.pt"
+    figure = dirs["figures_dir"] / "00_environment.csv"
+    ckpt.unlink()
+    figure.write_text("edited by hand\n")
+    s = statuses(dirs)
+    assert s["02_pretraining-l3"] == f"would run: output missing: {ckpt}"
+    assert s["00_environment"] == f"would run: output changed: {figure}"
+    assert s["02_pretraining-cmc"] == s["04_tables"] == "cached"  # their inputs' keys did not change
+    calls.clear()
+    assert pipeline.run("p", **dirs) == ["00_environment", "02_pretraining-l3"] == calls
+    assert ckpt.is_file() and set(statuses(dirs).values()) == {"cached"}
+    os.utime(figure, (1, 1))  # touched, not changed: the sha256 decides
+    assert statuses(dirs)["00_environment"] == "cached"
+    (dirs["runs_dir"] / ".stages" / "04_tables.json").write_text(json.dumps(
+        {k: v for k, v in json.loads((dirs["runs_dir"] / ".stages" / "04_tables.json").read_text()).items()
+         if k not in ("outputs", "outputs_format")}))
+    assert statuses(dirs)["04_tables"] == "would run: record from an older pipeline (lists no outputs)"
+
+
+@pytest.mark.parametrize("how", ["interrupted", "failed"])
+def test_an_interrupted_or_failed_rerun_is_never_cached(env, how):
+    import papermill as pm
+
+    repo, calls, dirs = env
+    _writing_execute(calls)
+    pipeline.run("p", **dirs)
+    ckpt = dirs["artifacts_dir"] / "02_pretraining-cmc" / "ckpt.pt"
+    ckpt.unlink()
+    error = KeyboardInterrupt() if how == "interrupted" else pm.PapermillExecutionError(
+        1, 1, "KeyboardInterrupt", "", "KeyboardInterrupt", [])
+    _writing_execute(calls, fail={"02_pretraining-cmc": error})
+    with pytest.raises(KeyboardInterrupt if how == "interrupted" else pipeline.PipelineError):
+        pipeline.run("p", force=True, **dirs)  # the key matches the old record: it must go all the same
+    records = dirs["runs_dir"] / ".stages"
+    assert not (records / "02_pretraining-cmc.json").exists() and (records / "02_pretraining-cmc.running").exists()
+    assert statuses(dirs)["02_pretraining-cmc"] == "would run: the last run of it did not finish (no record)"
+    calls.clear()
+    _writing_execute(calls)
+    assert "02_pretraining-cmc" in pipeline.run("p", **dirs) and calls[0] == "02_pretraining-cmc"
+    assert not (records / "02_pretraining-cmc.running").exists() and statuses(dirs)["02_pretraining-cmc"] == "cached"
+
+
+def test_what_an_unfinished_attempt_wrote_is_listed_by_the_run_that_finishes_it(env):
+    repo, calls, dirs = env
+    _writing_execute(calls, writes={"02_pretraining-cmc": {"shard-1.csv": "first attempt"}},
+                     fail={"02_pretraining-cmc": KeyboardInterrupt()})
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run("p", **dirs)
+    (dirs["figures_dir"] / "00_environment.csv").write_text("edited\n")  # 00 reruns first, after cmc's attempt
+    _writing_execute(calls)  # the resumed attempt finds shard-1 on disk and leaves it
+    assert pipeline.run("p", **dirs) == ["00_environment", "02_pretraining-cmc", "04_tables"]
+    record = json.loads((dirs["runs_dir"] / ".stages" / "02_pretraining-cmc.json").read_text())
+    assert "figures/shard-1.csv" in record["outputs"]
+    assert "figures/00_environment.csv" not in record["outputs"]  # written since, but 00's record lists it
+    (dirs["figures_dir"] / "shard-1.csv").unlink()
+    assert statuses(dirs)["02_pretraining-cmc"].startswith("would run: output missing:")
+
+
+def test_a_file_that_a_later_stage_rewrites_reruns_neither_stage(env):
+    repo, calls, dirs = env
+    shared = {"02_pretraining-l3": {"cache.csv": "l3's part\n"}, "02_pretraining-cmc": {"cache.csv": "l3 + cmc\n"}}
+    _writing_execute(calls, writes=shared)
+    assert pipeline.run("p", **dirs) == ALL
+    assert set(statuses(dirs).values()) == {"cached"}  # l3's digest of cache.csv is old; cmc's record is the latest
+    assert pipeline.run("p", **dirs) == []
+    (dirs["figures_dir"] / "cache.csv").unlink()
+    s = statuses(dirs)
+    assert s["02_pretraining-l3"].startswith("would run: output missing") and s["02_pretraining-cmc"] == s["02_pretraining-l3"]
+
+
+def test_a_second_pipeline_in_the_same_runs_directory_is_refused_with_the_holders_pid(env, capsys):
+    from cmtouch.locks import DirectoryLock
+
+    repo, calls, dirs = env
+    args = ["--preset", "p", "--runs-dir", str(dirs["runs_dir"]), "--figures-dir", str(dirs["figures_dir"]),
+            "--artifacts-dir", str(dirs["artifacts_dir"])]
+    with DirectoryLock(dirs["runs_dir"], name=".pipeline.lock", what="pipeline run"):
+        assert pipeline.main(args) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"another pipeline run is writing to {dirs['runs_dir']}" in err
+    assert f"held by pid {os.getpid()} on " in err and calls == []
+    assert pipeline.main(args) == 0 and calls == ALL  # released
+
+
+def test_kernel_sockets_left_by_a_killed_pipeline_are_removed(env, tmp_path):
+    import socket
+    import subprocess
+    import sys
+    import tempfile
+
+    repo, calls, dirs = env
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    tmp = Path(tempfile.gettempdir())
+    left, live = tmp / f"cmtouch-kernel-{dead}-1", tmp / f"cmtouch-kernel-{os.getppid()}-1"
+    socks = []
+    try:
+        for path in (left, live):
+            s = socket.socket(socket.AF_UNIX)
+            s.bind(str(path))
+            socks.append(s)
+        pipeline.run("p", **dirs)
+        assert not left.exists() and live.exists()  # a live process's sockets are its own
+    finally:
+        for s in socks:
+            s.close()
+        for path in (left, live):
+            path.unlink(missing_ok=True)
