@@ -777,7 +777,10 @@ def _stop_kernels() -> None:
 
 def remove_kernel_sockets() -> list[Path]:
     """Removes the kernel socket files (``cmtouch-kernel-<pid>-<n>`` in the temporary directory) of this
-    process, and those of pipelines no longer alive (killed with SIGKILL); returns what it removed."""
+    process, and those of pipelines no longer alive (killed with SIGKILL); returns what it removed.
+
+    Another pipeline's socket is removed only when its pid is gone and nothing listens on it (a pid
+    namespace that shares the temporary directory hides live pids)."""
     removed = []
     tmp = Path(tempfile.gettempdir())
     for path in tmp.glob("cmtouch-kernel-*-*"):
@@ -786,13 +789,28 @@ def remove_kernel_sockets() -> list[Path]:
             continue
         pid = int(m["pid"])
         try:
-            if not stat.S_ISSOCK(path.lstat().st_mode) or (pid != os.getpid() and pid_alive(pid)):
+            if not stat.S_ISSOCK(path.lstat().st_mode):
+                continue
+            if pid != os.getpid() and (pid_alive(pid) or _listening(path)):
                 continue
             path.unlink()
         except OSError:
             continue
         removed.append(path)
     return removed
+
+
+def _listening(path: Path) -> bool:
+    """Whether a process accepts connections on the Unix socket ``path``."""
+    import socket
+
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(1.0)
+        try:
+            s.connect(str(path))
+        except OSError:
+            return False
+        return True
 
 
 @contextlib.contextmanager

@@ -289,17 +289,20 @@ def test_kernel_sockets_left_by_a_killed_pipeline_are_removed(env, tmp_path):
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
                           text=True).stdout.strip()
     tmp = Path(tempfile.gettempdir())
-    left, live = tmp / f"cmtouch-kernel-{dead}-1", tmp / f"cmtouch-kernel-{os.getppid()}-1"
+    left = tmp / f"cmtouch-kernel-{dead}-1"
+    live = tmp / f"cmtouch-kernel-{os.getppid()}-1"  # a live pid's
+    listening = tmp / f"cmtouch-kernel-{dead}-2"  # a dead pid's, but listened on: a pid of another namespace
     socks = []
     try:
-        for path in (left, live):
+        for path in (left, live, listening):
             s = socket.socket(socket.AF_UNIX)
             s.bind(str(path))
             socks.append(s)
+        socks[-1].listen()
         pipeline.run("p", **dirs)
-        assert not left.exists() and live.exists()  # a live process's sockets are its own
+        assert not left.exists() and live.exists() and listening.exists()
     finally:
         for s in socks:
             s.close()
-        for path in (left, live):
+        for path in (left, live, listening):
             path.unlink(missing_ok=True)
