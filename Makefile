@@ -6,6 +6,15 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PRESET ?= small
+# Which PyTorch build `make install` puts in, at the lock's torch version: `cpu` or a CUDA tag such as
+# cu126 / cu128. Default: a CUDA build where an NVIDIA driver answers (`nvidia-smi -L`), else cpu.
+# A CUDA build always comes from PyTorch's own wheel index; the CPU build comes from the lock's
+# `+cpu` pin as pip finds it (this machine's local wheels), or from PyTorch's CPU index with
+# TORCH_FROM_INDEX=1 (a machine with only the public index: PyPI has no `+cpu` builds).
+TORCH ?= $(if $(shell nvidia-smi -L 2>/dev/null),cu126,cpu)
+TORCH_FROM_INDEX ?= $(if $(filter cpu,$(TORCH)),,1)
+TORCH_VERSION := $(shell sed -n 's/^torch==\([0-9.]*\).*/\1/p' requirements.lock)
+TORCH_INDEX := https://download.pytorch.org/whl/$(TORCH)
 # User values reach the commands through the environment ("$$PRESET"), never pasted into the shell
 # line: a path with spaces, quotes or ';' stays one argument, and no value runs as a command.
 export PRESET DRY_RUN COMPARE_ONLY KEEP
@@ -24,15 +33,29 @@ $(shell mkdir -p .jupyter/data .jupyter/runtime .jupyter/config .jupyter/ipython
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml requirements.lock jupyter/overrides.json
+$(STAMP): pyproject.toml requirements.lock jupyter/overrides.json $(VENV)/.torch-$(TORCH)
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
+ifeq ($(TORCH_FROM_INDEX),)
 	$(PY) -m pip install --quiet -r requirements.lock
+else
+	@# torch first, from PyTorch's index; then the rest of the lock without its torch pin.
+	$(PY) -m pip install --quiet --index-url $(TORCH_INDEX) "torch==$(TORCH_VERSION)+$(TORCH)"
+	grep -v '^torch==' requirements.lock > $(VENV)/requirements-$(TORCH).txt
+	$(PY) -m pip install --quiet -r $(VENV)/requirements-$(TORCH).txt
+endif
+ifneq ($(TORCH),cpu)
+	$(PY) -c "import torch; assert torch.version.cuda, 'installed torch has no CUDA'; print('torch', torch.__version__, 'CUDA', torch.version.cuda)"
+endif
 	$(PY) -m pip install --quiet --no-deps -e .
 	$(PY) -m ipykernel install --sys-prefix --name cmtouch --display-name "Python (cmtouch)"
 	@# The project's JupyterLab defaults (no "Jupyter news?" pop-up, no update check): lab/settings/overrides.json.
 	mkdir -p $(VENV)/share/jupyter/lab/settings && cp jupyter/overrides.json $(VENV)/share/jupyter/lab/settings/
 	@touch $(STAMP)
+
+# A venv remembers which torch build it holds: asking for another reinstalls.
+$(VENV)/.torch-$(TORCH):
+	@mkdir -p $(VENV) && rm -f $(VENV)/.torch-* && touch $@
 
 # ruff (lint + import order; config in pyproject.toml) on the code and tests, mypy on the package.
 lint: install

@@ -468,7 +468,8 @@ def _pair_generator(seed: int, rank: int, step: int) -> torch.Generator:
 # Checkpoints and the loss curve.
 
 
-def _rng_state() -> dict[str, Any]:
+def _rng_state(device: torch.device | None = None) -> dict[str, Any]:
+    """The global RNG states; the CUDA state only of ``device`` when it is a GPU (a CPU run never initialises CUDA)."""
     np_state = np.random.get_state()
     state: dict[str, Any] = {
         "torch": torch.get_rng_state(),
@@ -476,19 +477,23 @@ def _rng_state() -> dict[str, Any]:
                   "pos": int(np_state[2]), "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])},
         "python": random.getstate(),
     }
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
+    if device is not None and device.type == "cuda":
+        state["cuda"] = [torch.cuda.get_rng_state(device)]
     return state
 
 
-def _set_rng_state(state: Mapping[str, Any]) -> None:
+def _set_rng_state(state: Mapping[str, Any], device: torch.device | None = None) -> None:
+    """Restores what ``_rng_state`` saved; a CUDA state only onto this run's GPU, whatever device count wrote it."""
     torch.set_rng_state(state["torch"])
     n = state["numpy"]
     np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
     py = state["python"]
     random.setstate((py[0], tuple(py[1]), py[2]))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+    cuda = state.get("cuda") or []
+    if cuda and device is not None and device.type == "cuda":
+        # Older checkpoints hold every visible GPU's state; this rank's is the one at its index, else the first.
+        index = device.index or 0
+        torch.cuda.set_rng_state(cuda[index] if index < len(cuda) else cuda[0], device)
 
 
 def checkpoint_path(out_dir: str | os.PathLike[str], step: int) -> Path:
@@ -655,7 +660,8 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     if precision != "auto":
         return precision
     if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+        # Native bf16 only (Ampere and newer): with emulation counted, V100 / T4 would say yes and run slower.
+        return "bf16" if torch.cuda.is_bf16_supported(including_emulation=False) else "fp32"
     try:
         return "bf16" if torch.ops.mkldnn._is_mkldnn_bf16_supported() else "fp32"
     except (AttributeError, RuntimeError):
@@ -664,12 +670,26 @@ def resolve_precision(precision: str, device: torch.device) -> str:
 
 def _device(config: PretrainConfig, local_rank: int) -> torch.device:
     if config.device == "auto":
-        return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
-    if config.device.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"PretrainConfig: device {config.device!r} requested but CUDA is not available")
-    if config.device == "cuda":
-        return torch.device(f"cuda:{local_rank}")
-    return torch.device(config.device)
+        device = torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
+    elif config.device.startswith("cuda") and not torch.cuda.is_available():
+        why = ("this torch is a CPU build (torch.version.cuda is None): install a CUDA build, e.g. "
+               "`make install TORCH=cu126`" if torch.version.cuda is None else "no GPU is visible to this process")
+        raise ValueError(f"PretrainConfig: device {config.device!r} requested but {why}")
+    else:
+        device = torch.device(f"cuda:{local_rank}") if config.device == "cuda" else torch.device(config.device)
+    if device.type == "cuda":
+        _tune_cuda()
+    return device
+
+
+def _tune_cuda() -> None:
+    """TF32 matmuls / convs and cuDNN's autotuner: the usual speed settings on Ampere and newer (docs/deviations.md).
+
+    Both trade bit-reproducibility across GPUs for speed; the CPU path is untouched.
+    """
+    torch.backends.cuda.matmul.allow_tf32 = True
+    torch.backends.cudnn.allow_tf32 = True
+    torch.backends.cudnn.benchmark = True
 
 
 def _compatible(ckpt: Mapping[str, Any], config: PretrainConfig, path: Path,
@@ -926,7 +946,7 @@ class _Run:
         if ckpt is not None:
             model.load_state_dict(ckpt["model"])
             optimizer.load_state_dict(ckpt["optimizer"])
-            _set_rng_state(ckpt["rng"])
+            _set_rng_state(ckpt["rng"], self.device)
             state.step = int(ckpt["step"])
             state.elapsed = float(ckpt["elapsed"])
             state.history = [(int(r[0]), float(r[1]), float(r[2])) for r in ckpt["history"].tolist()]
@@ -949,7 +969,7 @@ class _Run:
             "precision": self.precision,
             "model": state.model.state_dict(),
             "optimizer": state.optimizer.state_dict(),
-            "rng": _rng_state(),
+            "rng": _rng_state(self.device),
             "normalizer": state.normalizer.stats(),
             "history": torch.tensor(state.history, dtype=torch.float64).reshape(-1, 3),
             "elapsed": state.elapsed,

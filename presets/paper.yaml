@@ -15,7 +15,7 @@ stages:
     foreach: {objective: [l3, cmdc, tcn, cmc, cpc, cpc_h, gen]}
     needs: ["01_collection-*"]
     parameters: {steps: 300000, all_seeds: [0, 1], curve_points: 6, batch_size: 16, seq_len: 200,
-                 vision_steps: 0, ckpt_every: 5000, precision: fp32, device: auto}
+                 vision_steps: 0, ckpt_every: 5000, precision: fp32, device: cuda}
   # The paper's classifier recipe: 50 000 full-batch steps at Adam 1e-4; within chooses the headline
   # episode feature on validation episodes first, the other experiments reuse it.
   - name: 03_few_shot-within
