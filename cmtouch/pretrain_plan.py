@@ -3,9 +3,12 @@
 Notebook 02 (papermill runs it once per objective) pretrains the touch encoder
 on the training split of every dataset × object set — {props, ycb} × {all,
 set1, set2} — the ``all`` runs with every pretraining seed, the set runs with
-the first (:func:`plan_runs`), each in :func:`run_dir` (the one place that knows
-the layout; evaluation finds its checkpoints there). The ``all`` runs also keep
-log-spaced checkpoints (:func:`log_spaced_steps`) for the compute curve.
+the first unless ``set_seeds`` says otherwise (:func:`plan_runs`), each in
+:func:`run_dir` (the one place that knows the layout; evaluation finds its
+checkpoints there). Every run keeps its step-0 checkpoint, the untrained
+encoder: the random-encoder baseline of every experiment is the step 0 of the
+same source and pretraining seed (:func:`kept_steps`). The ``all`` runs also
+keep log-spaced checkpoints (:func:`log_spaced_steps`) for the compute curve.
 :func:`pretrain_runs` runs (or resumes) them all with one recipe.
 """
 
@@ -43,9 +46,22 @@ def log_spaced_steps(total: int, n: int = 5) -> tuple[int, ...]:
     return tuple(steps)
 
 
-def plan_runs(datasets: Sequence[str], object_sets: Sequence[str], seeds: Sequence[int]) -> list[Run]:
-    """The runs of one objective, dataset by dataset: ``all`` with every seed, the other sets with the first."""
-    return [(ds, s, p) for ds in datasets for s in object_sets for p in (seeds if s == "all" else seeds[:1])]
+def plan_runs(datasets: Sequence[str], object_sets: Sequence[str], seeds: Sequence[int],
+              set_seeds: Sequence[int] | None = None) -> list[Run]:
+    """The runs of one objective, dataset by dataset: ``all`` with every seed, the other sets with ``set_seeds``.
+
+    ``set_seeds`` None: the first of ``seeds`` (one pretraining seed, which
+    leaves the unseen experiment's verdicts "insufficient replication").
+    """
+    sets = list(seeds[:1] if set_seeds is None else set_seeds)
+    return [(ds, s, p) for ds in datasets for s in object_sets for p in (seeds if s == "all" else sets)]
+
+
+def kept_steps(object_set: str, n_steps: int, curve_points: int) -> tuple[int, ...]:
+    """The checkpoints a run keeps besides its last: step 0 always; the compute curve's for ``all`` runs."""
+    if object_set == "all" and curve_points:
+        return tuple(sorted({0, *log_spaced_steps(n_steps, curve_points)}))
+    return (0,)
 
 
 def run_steps(dataset: str, object_set: str, steps: int, dataset_steps: Mapping[str, int] | None = None,
@@ -81,7 +97,7 @@ def pretrain_runs(
       runs: :func:`plan_runs` output.
       dataset_steps, set_steps: per-dataset steps of the ``all`` runs and the
         steps of the set runs (:func:`run_steps`).
-      curve_points: checkpoints the ``all`` runs keep for the compute curve (0: none).
+      curve_points: checkpoints the ``all`` runs keep for the compute curve (0: step 0 only, as every run).
       synthetic_episodes: > 0 trains on that many synthetic paired episodes instead (no dataset read).
 
     Returns:
@@ -100,7 +116,7 @@ def pretrain_runs(
             data_dir = None if synthetic_episodes else str(root / "data" / dataset)
             config = dataclasses.replace(
                 recipe, out_dir=str(out), steps=n_steps, seed=seed,
-                keep_steps=log_spaced_steps(n_steps, curve_points) if object_set == "all" and curve_points else (),
+                keep_steps=kept_steps(object_set, n_steps, curve_points),
                 data_dir=data_dir, classes=None if synthetic_episodes else tuple(objects.object_set(dataset, object_set)))
             if data_dir is None:
                 from cmtouch.data.synthetic import synthetic_paired_episodes

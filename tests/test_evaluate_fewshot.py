@@ -70,24 +70,22 @@ def test_stack_touch_inputs_concatenates_official_keys():
         F.stack_touch_inputs([{**ep, "shadowhand_motor/spatial_touch": np.ones((3, 16))}])
 
 
-def test_feature_cache_is_keyed_by_checkpoint_data_and_pooling(tmp_path):
+def test_feature_cache_is_keyed_by_the_weights_and_the_data(tmp_path):
     torch.manual_seed(0)
     enc = ToyEncoder()
     ckpt = tmp_path / "ckpt.pt"
-    torch.save(enc.state_dict(), ckpt)
     x = np.random.default_rng(2).normal(size=(6, 5, 63)).astype(np.float32)
     cache = tmp_path / "cache"
     f1 = F.cached_features(enc, ckpt, x, cache, pooling="last")
     assert len(list(cache.glob("*.npz"))) == 1
-    # A hit must not run the encoder: perturb its weights and expect the cached values.
-    with torch.no_grad():
-        enc.inp.weight.add_(1.0)
-    np.testing.assert_array_equal(F.cached_features(enc, ckpt, x, cache, pooling="last"), f1)
-    F.cached_features(enc, ckpt, x, cache, pooling="mean")
+    # Every pooling sits in the one entry; another data set is another entry.
+    np.testing.assert_array_equal(F.cached_features(enc, ckpt, x, cache, pooling="mean"), F.extract_features(enc, x, pooling="mean"))
     F.cached_features(enc, ckpt, x + 1, cache, pooling="last")
-    torch.save(enc.state_dict(), ckpt)  # new checkpoint bytes → new key
+    assert len(list(cache.glob("*.npz"))) == 2
+    with torch.no_grad():  # new weights → a new key (never the stale features)
+        enc.inp.weight.add_(1.0)
     f4 = F.cached_features(enc, ckpt, x, cache, pooling="last")
-    assert len(list(cache.glob("*.npz"))) == 4
+    assert len(list(cache.glob("*.npz"))) == 3
     assert not np.allclose(f4, f1)
     assert not list(cache.glob("*.tmp"))
 

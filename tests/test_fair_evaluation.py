@@ -1,5 +1,5 @@
 """A fair evaluation (issue: pretraining that learns): episode features, the validation-only feature choice,
-checkpoint selection by the configured step, like-for-like paper means, runs as bootstrap clusters."""
+checkpoint selection by the configured step, like-for-like paper means, runs of both seeds."""
 
 from __future__ import annotations
 
@@ -10,14 +10,14 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from test_report import make_results
+from test_report import METHODS, make_results
 
 from cmtouch.data.synthetic import synthetic_paired_episodes
 from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate import feature_choice
 from cmtouch.evaluate.features import pool, raw_features
 from cmtouch.evaluate.run import find_checkpoint
-from cmtouch.evaluate.stats import paired_bootstrap, with_run_ids
+from cmtouch.evaluate.stats import with_run_ids
 from cmtouch.pretrain_plan import log_spaced_steps, run_dir
 from cmtouch.report import tables
 from cmtouch.train import PretrainConfig, list_checkpoints, pretrain
@@ -101,22 +101,6 @@ def test_paper_means_are_compared_over_the_shots_both_ran() -> None:
     assert "1…100 mean is 66.1" in row.note
 
 
-def test_cluster_bootstrap_resamples_whole_runs() -> None:
-    rng = np.random.default_rng(0)
-    # 4 runs × 6 cells; a run-level offset makes cells within a run correlated.
-    runs = np.repeat(np.arange(4), 6)
-    diff = 0.02 + rng.normal(0, 0.03, 4)[runs] + rng.normal(0, 0.002, 24)
-    plain = paired_bootstrap(diff, np.zeros(24), n_boot=4000, seed=1)
-    clustered = paired_bootstrap(diff, np.zeros(24), n_boot=4000, seed=1, clusters=runs)
-    assert clustered.mean_diff == pytest.approx(plain.mean_diff)
-    assert (clustered.ci_high - clustered.ci_low) > 2 * (plain.ci_high - plain.ci_low)
-    # reference: resample run means (equal cluster sizes)
-    means = np.array([diff[runs == r].mean() for r in range(4)])
-    ref = np.random.default_rng(1)
-    boot = np.quantile(means[ref.integers(0, 4, size=(4000, 4))].mean(1), [0.025, 0.975])
-    assert clustered.ci_low == pytest.approx(boot[0], abs=1e-12) and clustered.ci_high == pytest.approx(boot[1], abs=1e-12)
-
-
 def test_runs_combine_pretraining_and_few_shot_seeds() -> None:
     df = pd.DataFrame({"seed": [0, 1, 0, 1], "pretrain_seed": [0, 0, 1, 1]})
     assert with_run_ids(df)["seed"].tolist() == [0, 1, 1000, 1001]
@@ -135,9 +119,9 @@ def test_no_table_is_written_whose_every_cell_is_na(tmp_path: Path) -> None:
 def test_learning_checks_name_the_goals() -> None:
     from cmtouch.report import claims
 
-    df = make_results(effect={"within": {"gen": 0.10, "cmc": 0.05}}, noise=0.005)
-    df = pd.concat([df, df[df.method == "raw"].assign(method="random-frozen", accuracy=lambda d: d.accuracy - 0.02)])
-    checks = claims.learning_checks(df, "gen", n_boot=500)
+    df = make_results(effect={"within": {"gen": 0.10, "cmc": 0.05, "random-frozen": -0.02}}, noise=0.005,
+                      pretrain_seeds=(0, 1, 2), methods=(*METHODS, "random-frozen"))
+    checks = claims.learning_checks(df, "gen")
     assert set(checks["check"]) == {"best vs raw @1", "best vs random-frozen @1", "best vs raw @5",
                                     "best vs random-frozen @5", "objective vs random"}
     assert (checks[checks.check.str.startswith("best")]["verdict"] == "confirmed").all()

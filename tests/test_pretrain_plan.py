@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cmtouch.pretrain_plan import log_spaced_steps, plan_runs, pretrain_runs, run_dir, run_steps
+from cmtouch.pretrain_plan import kept_steps, log_spaced_steps, plan_runs, pretrain_runs, run_dir, run_steps
 from cmtouch.train import PretrainConfig, list_checkpoints, load_checkpoint, read_loss_csv
 
 
@@ -13,6 +13,13 @@ def test_plan_runs_every_seed_for_all_and_the_first_for_the_sets() -> None:
         ("props", "all", 0), ("props", "all", 1), ("props", "set1", 0),
         ("ycb", "all", 0), ("ycb", "all", 1), ("ycb", "set1", 0)]
     assert plan_runs(["ycb"], ["set2"], [3, 4]) == [("ycb", "set2", 3)]
+    assert plan_runs(["ycb"], ["all", "set2"], [3, 4], set_seeds=[3, 4]) == [
+        ("ycb", "all", 3), ("ycb", "all", 4), ("ycb", "set2", 3), ("ycb", "set2", 4)]
+
+
+def test_every_run_keeps_step_0() -> None:
+    assert kept_steps("set1", 100, 5) == (0,) and kept_steps("all", 100, 0) == (0,)
+    assert kept_steps("all", 2000, 5) == log_spaced_steps(2000, 5) and kept_steps("all", 2000, 5)[0] == 0
 
 
 def test_run_steps_per_dataset_and_for_the_sets() -> None:
@@ -37,6 +44,7 @@ def test_pretrain_runs_writes_each_run_where_evaluation_looks(tmp_path: Path) ->
         assert read_loss_csv(ckpt.parent / "loss.csv")
     kept = [s for s, _ in list_checkpoints(got["props", "all", 1].parent)]
     assert kept == list(log_spaced_steps(4, 3))
-    assert [s for s, _ in list_checkpoints(got["props", "set1", 0].parent)] == [2]
+    # Set runs keep their untrained step 0 too: the unseen experiment's paired random encoder.
+    assert [s for s, _ in list_checkpoints(got["props", "set1", 0].parent)] == [0, 2]
     again = pretrain_runs(recipe, tmp_path, runs, set_steps=2, curve_points=3, synthetic_episodes=4)
     assert again == got  # finished runs return at once

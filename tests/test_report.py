@@ -8,6 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from cmtouch.evaluate import stats
 from cmtouch.evaluate.experiments import RESULT_COLUMNS
 from cmtouch.report import claims, paper_numbers, radar, tables
 
@@ -23,32 +24,40 @@ TASKS = (
 
 
 def make_results(effect: dict[str, dict[str, float]] | None = None, noise: float = 0.01, seeds: int = 3,
-                 seed: int = 0, capped: int | None = None) -> pd.DataFrame:
-    """Synthetic tidy results: accuracy = f(shot) + effect[experiment][method] + noise."""
+                 seed: int = 0, capped: int | None = None, pretrain_seeds: tuple[int, ...] | None = None,
+                 methods: tuple[str, ...] = METHODS) -> pd.DataFrame:
+    """Synthetic tidy results: accuracy = f(shot) + effect[experiment][method] + noise.
+
+    With ``pretrain_seeds`` every method but raw and scratch has one run per
+    (pretraining seed, few-shot seed) and raw / scratch one per few-shot seed
+    (empty ``pretrain_seed``), as ``run_experiment`` writes them.
+    """
     rng = np.random.default_rng(seed)
     effect = effect or {}
     rows = []
 
-    def add(exp, src, tgt, obj, m, k, s):
+    def add(exp, src, tgt, obj, m, k, s, ps):
+        base = dict(experiment=exp, source=src, target=tgt, object=obj, method=m, shot=k, seed=s, n_classes=10,
+                    n_test=5, pretrain_seed=ps, pretrain_touch_steps=np.nan if ps is None else 240_000)
         if capped is not None and k > capped:
-            rows.append(dict(experiment=exp, source=src, target=tgt, object=obj, method=m, shot=k, seed=s,
-                             accuracy=np.nan, n_classes=10, n_train=0, n_test=5, steps=0,
+            rows.append(dict(base, accuracy=np.nan, n_train=0, steps=0,
                              note=f"n/a: fewer than {k} train episodes per class (min {capped})"))
             return
         acc = 0.2 + 0.6 * np.log(k + 1) / np.log(101) + effect.get(exp, {}).get(m, 0.0) + rng.normal(0, noise)
-        rows.append(dict(experiment=exp, source=src, target=tgt, object=obj, method=m, shot=k, seed=s,
-                         accuracy=float(np.clip(acc, 0, 1)), n_classes=10, n_train=k * 10, n_test=5, steps=10, note=""))
+        rows.append(dict(base, accuracy=float(np.clip(acc, 0, 1)), n_train=k * 10, steps=10, note=""))
 
-    for exp, src, tgt in TASKS:
-        for m in METHODS:
-            for k in SHOTS:
-                for s in range(seeds):
-                    add(exp, src, tgt, "", m, k, s)
-    for obj in OBJECTS:
-        for m in METHODS:
-            for k in SHOTS:
-                for s in range(seeds):
-                    add("pose", "ycb:all", "ycb:pose", obj, m, k, s)
+    def runs(m):
+        if pretrain_seeds is None or m in ("raw", "scratch"):
+            return [None]
+        return list(pretrain_seeds)
+
+    tasks = [(exp, src, tgt, "") for exp, src, tgt in TASKS] + [("pose", "ycb:all", "ycb:pose", o) for o in OBJECTS]
+    for exp, src, tgt, obj in tasks:
+        for m in methods:
+            for ps in runs(m):
+                for k in SHOTS:
+                    for s in range(seeds):
+                        add(exp, src, tgt, obj, m, k, s, ps)
     return pd.DataFrame(rows, columns=list(RESULT_COLUMNS))
 
 
@@ -186,20 +195,23 @@ def test_radar_curves_and_confusions_write_png_and_pdf(tmp_path):
 
 # ----------------------------------------------------------------------------- claims
 
+WITH_RANDOM = (*METHODS, "random-frozen")
+
+
 def _verdicts(df, **kw):
-    summary, details = claims.findings(df, n_boot=1000, **kw)
+    summary, details = claims.findings(df, **kw)
     return dict(zip(summary["claim"], summary["verdict"])), details
 
 
 SSL = ("cpc", "cpc_h", "gen", "cmc", "cmdc", "l3", "tcn")
 
 
-def test_claims_confirmed_on_data_built_to_confirm():
+def _confirming(noise: float = 0.01) -> pd.DataFrame:
     eff = {exp: {m: 0.08 for m in SSL} | {"raw": -0.1} for exp in ("within", "unseen", "cross", "pose")}
     eff["within"]["gen"] = 0.2                       # C3: CM-GEN best within a dataset
     eff["cross"]["gen"] = -0.2                       # C5: CM-GEN worst across datasets
     eff["pose"]["gen"] = -0.2                        # C6: CM-GEN poor on pose
-    df = make_results(eff)
+    df = make_results(eff, noise=noise, pretrain_seeds=(0, 1, 2), methods=WITH_RANDOM)
     # C4: CM-GEN best at 1-5 shots on unseen objects, TCN/L3 better than it at 50-100.
     low = (df.experiment == "unseen") & (df.method == "gen") & df.shot.isin([1, 3, 5])
     high = (df.experiment == "unseen") & (df.method == "gen") & df.shot.isin([50, 100])
@@ -207,11 +219,37 @@ def test_claims_confirmed_on_data_built_to_confirm():
     df.loc[high, "accuracy"] -= 0.1
     # C7: props easier than YCB.
     df.loc[(df.experiment == "within") & (df.target == "props:all"), "accuracy"] += 0.1
-    v, details = _verdicts(df)
-    assert v == {f"C{i}": "confirmed" for i in range(1, 8)}, details[details.verdict != "confirmed"]
-    c1 = details[details.claim == "C1"].iloc[0]
-    assert c1["diff"] > 0.15 and c1["ci_low"] > 0 and c1["relative"] > 0
+    return df
+
+
+def test_claims_confirmed_on_data_built_to_confirm():
+    v, details = _verdicts(_confirming())
+    assert v == {c.id: "confirmed" for c in claims.CLAIMS}, details[details.verdict != "confirmed"]
+    c1 = details[(details.claim == "C1") & details.counts].iloc[0]
+    assert c1["diff"] > 0.15 and c1["ci_low"] > 0 and c1["vs_random"] == "confirmed"
+    assert c1["design"] == "P3 × S3" and c1["dominant"] in ("pretraining seeds", "few-shot seeds", "PS")
+    assert c1["budget_low"] == c1["budget_high"] == 240_000
     assert len(details[details.claim == "C3"]) == 6  # CM-GEN vs each of the six others
+    # Breakdown rows: one per experiment block, not counted in the verdict.
+    blocks = details[(details.claim == "C1") & ~details.counts]
+    assert set(blocks["block"]) == {" ".join(t) for t in TASKS} | {"pose ycb:all ycb:pose"}
+
+
+def test_a_gain_the_random_encoder_matches_is_explained_by_the_architecture():
+    df = _confirming()
+    df.loc[df.method == "random-frozen", "accuracy"] += 0.08  # the untrained encoder does as well as the objectives
+    v, details = _verdicts(df)
+    assert v["C1"] == v["C2"] == stats.EXPLAINED
+    c2 = details[(details.claim == "C2") & details.counts].iloc[0]
+    assert c2["vs_baseline"] == "confirmed" and c2["vs_random"] != "confirmed"
+    assert v["C3"] == "confirmed"  # objective-vs-objective claims need no control
+
+
+def test_one_pretraining_seed_is_insufficient_replication():
+    eff = {exp: {m: 0.08 for m in SSL} | {"raw": -0.1} for exp in ("within", "unseen", "cross", "pose")}
+    v, details = _verdicts(make_results(eff, pretrain_seeds=(0,), methods=WITH_RANDOM))
+    assert v["C1"] == v["C2"] == stats.INSUFFICIENT
+    assert details.loc[details.claim == "C1", "design"].str.startswith("P1").all()
 
 
 def test_claims_refuted_when_the_opposite_holds():
@@ -219,34 +257,48 @@ def test_claims_refuted_when_the_opposite_holds():
     eff["within"]["gen"] = -0.3
     eff["cross"]["gen"] = 0.1
     eff["pose"]["gen"] = 0.1
-    df = make_results(eff)
+    df = make_results(eff, pretrain_seeds=(0, 1, 2), methods=WITH_RANDOM)
     v, _ = _verdicts(df)
     assert v["C1"] == v["C2"] == v["C3"] == v["C5"] == v["C6"] == "refuted"
 
 
 def test_claims_inconclusive_on_noise():
-    df = make_results(noise=0.03, seeds=2, seed=4)
+    df = make_results(noise=0.03, seeds=3, seed=4, pretrain_seeds=(0, 1, 2), methods=WITH_RANDOM)
     # Identical method distributions: the CI of any difference should straddle 0.
-    summary, details = claims.findings(df, n_boot=1000)
-    v = dict(zip(summary["claim"], summary["verdict"]))
-    assert v["C2"] == "inconclusive" and v["C1"] == "inconclusive"
-    assert (details.loc[details.claim == "C2", "verdict"] == "inconclusive").all()
+    v, details = _verdicts(df)
+    assert v["C2"] in ("inconclusive", stats.INSUFFICIENT) and v["C1"] in ("inconclusive", stats.INSUFFICIENT)
+    assert not details.loc[details.claim == "C2", "verdict"].isin(["confirmed", "refuted"]).any()
+
+
+def test_source_statistics_claim_reads_the_src_rows():
+    df = _confirming()
+    src = df[(df.experiment == "cross") & df.method.isin([*SSL, "random-frozen"])].copy()
+    src["method"] += "~src"
+    src["accuracy"] -= 0.3  # the source rule hurts every encoder on the other dataset
+    v, details = _verdicts(pd.concat([df, src], ignore_index=True))
+    assert v["C1"] == "confirmed"
+    cross = details[(details.claim == "C1-src") & (details.block == "cross props:all ycb:all")].iloc[0]
+    assert cross["verdict"] == "refuted" and cross["diff"] < -0.1
+    head = details[(details.claim == "C1") & (details.block == "cross props:all ycb:all")].iloc[0]
+    assert head["verdict"] == "confirmed"
+    rules = tables.input_rules_table(pd.concat([df, src], ignore_index=True), shots=[1, 5])
+    assert "gen~src" in rules.rows and tables.display_name("gen~src") == "CM-GEN (source stats)"
 
 
 def test_missing_methods_are_not_tested_and_outputs_are_written(tmp_path):
-    df = make_results()
+    df = _confirming()
     df = df[df.method != "raw"]
     v, details = _verdicts(df)
     assert v["C1"] == claims.NOT_TESTED and "no results" in details[details.claim == "C1"].iloc[0]["note"]
-    paths = claims.write_findings(df, tmp_path, n_boot=200)
+    no_random = _verdicts(_confirming()[lambda d: d.method != "random-frozen"])[0]
+    assert no_random["C2"] == claims.NOT_TESTED and no_random["C3"] == "confirmed"
+    paths = claims.write_findings(_confirming(), tmp_path)
     md = paths["md"].read_text()
-    assert all(f"| C{i} |" in md for i in range(1, 8))
-    assert re.search(r"\[[+-]\d+\.\d, [+-]\d+\.\d\]", md)
-    assert len(pd.read_csv(paths["csv"])) == 7
+    assert all(f"| {c.id} |" in md for c in claims.CLAIMS)
+    assert re.search(r"\[[+-]\d+\.\d, [+-]\d+\.\d\]", md) and "1/4,000" in md and "insufficient replication" in md
+    assert len(pd.read_csv(paths["csv"])) == len(claims.CLAIMS)
 
 
 def test_findings_are_deterministic():
-    df = make_results(noise=0.03)
-    a = claims.findings(df, n_boot=500, seed=1)[1]
-    b = claims.findings(df, n_boot=500, seed=1)[1]
-    pd.testing.assert_frame_equal(a, b)
+    df = make_results(noise=0.03, pretrain_seeds=(0, 1), methods=WITH_RANDOM)
+    pd.testing.assert_frame_equal(claims.findings(df)[1], claims.findings(df)[1])

@@ -12,9 +12,12 @@ the few-shot labels) and ``random`` (frozen randomly initialised encoder).
 from the pretrained init); ``--probes`` adds ``<objective>+linear`` and
 ``<objective>+knn`` on the same frozen features.
 
-``--data`` and ``--checkpoints`` are laid out as :mod:`cmtouch.evaluate.run` describes.
+``--data`` and ``--checkpoints`` are laid out as :mod:`cmtouch.evaluate.run` describes, which also
+states the input rule (the target task's training statistics for every encoder) and the random encoder
+(the paired step 0).
 
-Outputs in ``--out``: ``<experiment>.csv`` (tidy results), for pose also
+Outputs in ``--out``: ``<experiment>.csv`` (tidy results), ``<experiment>_episodes.npz`` (every test
+episode's outcome, which the verdicts resample), for pose also
 ``pose_confusion.npz``; with ``--report`` the tables, figures and findings of
 this run under ``--out/report``.
 """
@@ -53,6 +56,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--pooling", choices=("auto", "last", "mean", "last+mean"), default="last",
                    help="headline episode feature; auto = chosen on validation episodes by the within experiment")
     p.add_argument("--feature-variants", action="store_true", help="also report the other episode features (<method>@<pooling>)")
+    p.add_argument("--no-source-variants", dest="source_variants", action="store_false",
+                   help="unseen / cross: do not also report the frozen encoders under the source set's input statistics "
+                        "(<method>~src)")
     p.add_argument("--pretrain-steps", type=int, default=None, help="checkpoint step (default: each run's configured final step)")
     p.add_argument("--pretrain-seeds", type=int, nargs="+", default=[0], help="pretraining seeds to evaluate")
     p.add_argument("--steps", type=int, default=FewShotConfig.steps, help="max MLP steps (paper: 50000)")
@@ -105,7 +111,7 @@ def main(argv: list[str]) -> int:
             datasets=args.dataset, shots=args.shots, seeds=args.seeds, config=config, cache=args.cache,
             root_seed=args.root_seed, finetune=args.finetune, probes=args.probes, progress=args.progress,
             pretrain_steps=args.pretrain_steps, pretrain_seeds=args.pretrain_seeds,
-            feature_variants=args.feature_variants)
+            feature_variants=args.feature_variants, source_variants=args.source_variants)
     except (ValueError, FileNotFoundError, OSError) as e:  # bad data, checkpoint, output: one line, named
         print(f"cmtouch fewshot: error: {e}", file=sys.stderr)
         return 2
@@ -116,6 +122,6 @@ def main(argv: list[str]) -> int:
         rep = args.out / "report"
         tables.write_all(results, rep, shots=args.shots)
         radar.write_all(results, rep, confusions or None)
-        claims.write_findings(results, rep)
+        claims.write_findings(results, rep, episodes=ex.read_episodes(ex.episodes_path(args.out / f"{args.experiment}.csv")))
         print(f"wrote report to {rep}")
     return 0

@@ -5,14 +5,16 @@ For each objective, the kept checkpoints of its ``<dataset>-all`` runs
 random baseline with the very init the objective started from, then
 log-spaced steps up to the preset's budget) are evaluated like the within
 experiment (same subsets, classifier seeds and recipe, the headline episode
-feature), on every pretraining seed. Raw features and scratch, from the within
-experiment, are the reference lines. The figure and CSV land under
-``figures/<preset>/``.
+feature, the same input rule: the target pool's training statistics), on
+every pretraining seed. Checkpoints with identical encoder weights (step 0 of
+every objective of a seed) are extracted and classified once. Raw features
+and scratch, from the within experiment, are the reference lines. Each point
+carries its pretraining compute (touch steps and its share of the paper's).
+The figure and CSV land under ``figures/<preset>/``.
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,11 +23,12 @@ import numpy as np
 import pandas as pd
 
 from cmtouch.evaluate import experiments as ex
-from cmtouch.evaluate.features import cached_features
+from cmtouch.evaluate.features import cached_feature_set, weights_digest
 from cmtouch.evaluate.fewshot import FewShotConfig
-from cmtouch.evaluate.run import find_checkpoint, load_frozen_encoder, load_pool
+from cmtouch.evaluate.run import find_checkpoint, load_pool, load_source_encoder, target_statistics, train_inputs
 from cmtouch.files import atomic_write_text
 from cmtouch.pretrain_plan import run_dir
+from cmtouch.report.paper_numbers import PAPER_PRETRAIN_TOUCH_STEPS as PAPER_TOUCH_STEPS
 
 
 def curve_results(
@@ -45,9 +48,9 @@ def curve_results(
     """Within-experiment accuracy of every kept checkpoint.
 
     Returns:
-      Tidy results (``RESULT_COLUMNS``) with ``pretrain_step`` and
-      ``pretrain_seed``; identical features (step 0 shares one init across
-      objectives) are classified once and their rows copied.
+      Tidy results (``RESULT_COLUMNS``) with ``pretrain_step``, ``pretrain_seed``
+      and ``pretrain_touch_steps``; checkpoints with identical encoder weights
+      (step 0 shares one init across objectives) are classified once and their rows copied.
     """
     from tqdm.auto import tqdm
 
@@ -59,6 +62,7 @@ def curve_results(
     for ds in datasets:
         pool = load_pool(data, ds)
         assert pool.inputs is not None
+        stats = target_statistics(train_inputs(pool))
         for seed in pretrain_seeds:
             done: dict[str, pd.DataFrame] = {}
             for obj in objectives:
@@ -66,26 +70,40 @@ def curve_results(
                 if not kept:
                     raise FileNotFoundError(f"compute curve: no checkpoints of {obj} {ds}:all seed {seed}")
                 for step, path in kept:
-                    feats = cached_features(load_frozen_encoder(path), path, pool.inputs, cache,
-                                            pooling=config.pooling, device=config.device)
-                    key = hashlib.sha256(np.ascontiguousarray(feats).tobytes()).hexdigest()
+                    enc = load_source_encoder(path)
+                    module = enc.frozen(stats)
+                    key = weights_digest(module)
                     if key not in done:
-                        done[key] = ex.run_within(pool, {"m": ex.FrozenFeatures(feats)}, shots=shots, seeds=seeds,
-                                                  config=config, root_seed=root_seed)
-                    frames.append(done[key].assign(method=obj, pretrain_step=step, pretrain_seed=seed))
+                        feats = cached_feature_set(module, pool.inputs, cache, source=path, device=config.device)
+                        done[key] = ex.run_within(pool, {"m": ex.FrozenFeatures(feats[config.pooling])}, shots=shots,
+                                                  seeds=seeds, config=config, root_seed=root_seed)
+                    frames.append(done[key].assign(method=obj, pretrain_step=step, pretrain_seed=seed,
+                                                   pretrain_touch_steps=enc.touch_steps))
                 bar.update(1)
     bar.close()
-    return pd.concat(frames, ignore_index=True)
+    curve = pd.concat(frames, ignore_index=True)
+    return curve.assign(paper_compute_share=curve["pretrain_touch_steps"] / PAPER_TOUCH_STEPS)
 
 
 def summarize(curve: pd.DataFrame) -> pd.DataFrame:
-    """Mean, std and a 95 % t-interval over runs (pretraining × few-shot seeds) per point."""
-    from scipy import stats as st
+    """Mean and the 95 % interval per point over pretraining × few-shot seeds as crossed factors.
 
-    g = curve.dropna(subset=["accuracy"]).groupby(["target", "method", "pretrain_step", "shot"])["accuracy"]
-    out = g.agg(mean="mean", std="std", n="count").reset_index()
-    half = st.t.ppf(0.975, np.maximum(out["n"] - 1, 1)) * out["std"].fillna(0) / np.sqrt(out["n"])
-    return out.assign(ci_low=out["mean"] - half, ci_high=out["mean"] + half)
+    The interval is ``stats.crossed_interval`` of the ``[pretraining seed,
+    few-shot seed]`` accuracies (the test episodes are fixed here; the verdicts
+    resample them too). With one pretraining seed it cannot be estimated: NaN.
+    """
+    from cmtouch.evaluate.stats import crossed_interval
+
+    rows = []
+    keys = ["target", "method", "pretrain_step", "shot"]
+    for key, d in curve.dropna(subset=["accuracy"]).groupby(keys):
+        grid = d.pivot_table(index="pretrain_seed", columns="seed", values="accuracy", aggfunc="mean").dropna(axis=1)
+        est = crossed_interval(grid.to_numpy(), ("P", "S")) if grid.size else None
+        rows.append(dict(zip(keys, key), mean=float(d["accuracy"].mean()), std=float(d["accuracy"].std()),
+                         n=int(d["accuracy"].count()), ci_low=est.ci_low if est else np.nan,
+                         ci_high=est.ci_high if est else np.nan, design=est.design if est else "",
+                         paper_compute_share=float(d["paper_compute_share"].max()) if "paper_compute_share" in d else np.nan))
+    return pd.DataFrame(rows)
 
 
 def reference_lines(within: pd.DataFrame, methods: Sequence[str] = ("raw", "scratch")) -> pd.DataFrame:
@@ -95,7 +113,11 @@ def reference_lines(within: pd.DataFrame, methods: Sequence[str] = ("raw", "scra
 
 
 def plot(summary: pd.DataFrame, references: pd.DataFrame, stem: str | os.PathLike[str], title: str = "") -> list[Path]:
-    """One panel per (dataset, shot): accuracy vs pretraining steps per objective, bands = 95 % CI over runs."""
+    """One panel per (dataset, shot): accuracy vs pretraining steps per objective.
+
+    Bands: the 95 % interval over pretraining × few-shot seeds (``summarize``); tick labels
+    give each step's share of the paper's pretraining compute where the summary has it.
+    """
     import matplotlib.pyplot as plt
 
     from cmtouch.files import save_figure
@@ -123,7 +145,7 @@ def plot(summary: pd.DataFrame, references: pd.DataFrame, stem: str | os.PathLik
                     ax.axhline(float(r["accuracy"].iloc[0]) * 100, ls=style, c="k", lw=1, label=m)
             ax.set_xscale("log")
             steps = sorted(summary.loc[summary["target"] == tgt, "pretrain_step"].unique())
-            ax.set_xticks([s + 1 for s in steps], [str(s) for s in steps])
+            ax.set_xticks([s + 1 for s in steps], [_tick(summary, tgt, s) for s in steps])
             ax.minorticks_off()
             ax.set_ylim(0, 100)
             ax.set_title(f"{tgt} · {k}-shot", fontsize=9)
@@ -135,6 +157,14 @@ def plot(summary: pd.DataFrame, references: pd.DataFrame, stem: str | os.PathLik
     fig.suptitle(title or "Frozen-feature few-shot accuracy against pretraining compute (step 0 = frozen random init)", fontsize=10)
     fig.tight_layout(rect=(0, 0, 0.87, 0.96))
     return save_figure(fig, stem)
+
+
+def _tick(summary: pd.DataFrame, target: str, step: int) -> str:
+    """``"600"`` and, when known, its share of the paper's compute below (``"1/4000"``)."""
+    share = summary.loc[(summary["target"] == target) & (summary["pretrain_step"] == step)].get("paper_compute_share")
+    if share is None or not np.isfinite(share.max()) or share.max() <= 0:
+        return str(step)
+    return f"{step}\n1/{1 / share.max():,.0f}"
 
 
 def write(curve: pd.DataFrame, summary: pd.DataFrame, out_dir: str | os.PathLike[str]) -> dict[str, Path]:
@@ -163,10 +193,12 @@ def tsne_panels(data: Path, checkpoints: Path, objective: str, dataset: str, *, 
     pool = load_pool(data, dataset)
     assert pool.inputs is not None
     test = np.flatnonzero(pool.is_test)
+    stats = target_statistics(train_inputs(pool))
     panels = {}
     for title, step in ((f"random encoder (step 0 of {objective})", 0), (f"{objective}, final checkpoint", None)):
         path = find_checkpoint(checkpoints, objective, dataset, "all", step, pretrain_seed)
-        panels[title] = cached_features(load_frozen_encoder(path), path, pool.inputs, cache, pooling=pooling)[test]
+        module = load_source_encoder(path).frozen(stats)
+        panels[title] = cached_feature_set(module, pool.inputs, cache, source=path)[pooling][test]
     return panels, np.asarray(pool.object_id)[test]
 
 

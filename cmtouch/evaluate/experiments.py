@@ -21,11 +21,15 @@ training episodes are permuted once and the k-shot set is the first k of that
 order, so 1-shot ⊂ 3-shot ⊂ … (nested), class-balanced, and drawn only from
 rows outside the test mask. Every method
 sees the same subsets and the same classifier-init seed for a (seed, shot)
-cell, so method differences are paired. A shot count larger than the
+cell, so method differences are paired; neither seed depends on the
+pretraining seed, so few-shot seed s is the same draw under every
+pretraining seed (the two are crossed factors, as the verdicts assume). A shot count larger than the
 smallest class's training pool yields a row with ``accuracy`` NaN and a
 ``note`` saying why (tables show the note, statistics skip the row).
 
-Results are a tidy ``pandas.DataFrame`` with columns ``RESULT_COLUMNS``.
+Results are a tidy ``pandas.DataFrame`` with columns ``RESULT_COLUMNS``; each
+row's test outcomes (which episode was classified correctly) can be collected
+(``run_task(episodes=...)``) and stored beside the CSV (``write_episodes``).
 """
 
 from __future__ import annotations
@@ -54,8 +58,10 @@ DATASETS: tuple[str, ...] = ("props", "ycb")
 
 RESULT_COLUMNS: tuple[str, ...] = (
     "experiment", "source", "target", "object", "method", "shot", "seed",
-    "accuracy", "n_classes", "n_train", "n_test", "steps", "note", "pretrain_seed",
+    "accuracy", "n_classes", "n_train", "n_test", "steps", "note", "pretrain_seed", "pretrain_touch_steps",
 )
+#: Columns a results file written before they existed may lack (read as empty).
+LATER_COLUMNS: tuple[str, ...] = ("pretrain_touch_steps",)
 
 
 def set_name(dataset: str, subset: str) -> str:
@@ -111,11 +117,14 @@ class FrozenFeatures:
       features: ``[N, F]``.
       classifier: "mlp" (the main tables), "linear" (logistic-regression probe) or "knn".
       knn_k: neighbours for "knn".
+      pretrain_touch_steps: touch steps the encoder was pretrained on
+        (steps × batch × sequence length; 0 for raw features and step 0).
     """
 
     features: np.ndarray
     classifier: str = "mlp"
     knn_k: int = 5
+    pretrain_touch_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.classifier not in ("mlp", "linear", "knn"):
@@ -132,10 +141,12 @@ class TrainedEncoder:
       make_encoder: returns a new module each call: a random init (scratch)
         or a copy of a pretrained encoder (fine-tune).
       pooling: the episode feature it trains with (None: the config's).
+      pretrain_touch_steps: as ``FrozenFeatures`` (0 for scratch).
     """
 
     make_encoder: Callable[[], nn.Module]
     pooling: str | None = None
+    pretrain_touch_steps: int = 0
 
 
 Method = FrozenFeatures | TrainedEncoder | np.ndarray
@@ -264,6 +275,7 @@ def run_task(
     root_seed: int = 0,
     object_name: str = "",
     confusions: dict[tuple[str, str, int], np.ndarray] | None = None,
+    episodes: list[dict] | None = None,
     progress: bool = False,
 ) -> pd.DataFrame:
     """One few-shot task: classes = distinct ``labels[rows]``; every method × shot × seed.
@@ -283,6 +295,9 @@ def run_task(
       object_name: the pose experiment's object ("" otherwise).
       confusions: if given, (method, object, shot) → confusion matrix [c, c]
         (rows true, columns predicted) summed over seeds is accumulated here.
+      episodes: if given, one record per result row is appended: its key
+        columns, the pool rows of the test episodes and whether each was
+        classified correctly (``write_episodes`` stores them beside the CSV).
       progress: show a tqdm bar.
 
     Returns:
@@ -320,21 +335,34 @@ def run_task(
         for k in shots:
             if k > min_count:
                 note = f"n/a: fewer than {k} train episodes per class (min {min_count})"
-                records += [dict(base, method=name, shot=k, seed=seed, accuracy=np.nan, n_train=0, steps=0, note=note)
-                            for name in ms]
+                records += [dict(base, method=name, shot=k, seed=seed, accuracy=np.nan, n_train=0, steps=0, note=note,
+                                 pretrain_touch_steps=m.pretrain_touch_steps) for name, m in ms.items()]
                 bar.update(len(ms))
                 continue
             # The seed and shot count enter as names (hashed text), as they always have.
             init_seed = derive_seed(root_seed, "init", target, object_name, str(seed), str(k))
-            for name, method in ms.items():
-                acc, preds, steps, n_train = _run_one(name, method, pool, task, subsets[k], config, init_seed)
-                records.append(dict(base, method=name, shot=k, seed=seed, accuracy=acc, n_train=n_train, steps=steps,
-                                    note=""))
-                if confusions is not None:
-                    _add_confusion(confusions, (name, object_name, k), task.y_test, preds, task.classes.size)
-                bar.update(1)
+            records += _score_methods(ms, pool, task, subsets[k], config, init_seed, dict(base, shot=k, seed=seed),
+                                      confusions, episodes)
+            bar.update(len(ms))
     bar.close()
     return pd.DataFrame.from_records(records, columns=list(RESULT_COLUMNS))
+
+
+def _score_methods(methods: Mapping[str, FrozenFeatures | TrainedEncoder], pool: EpisodePool, task: _TaskRows,
+                   train_rows: np.ndarray, config: FewShotConfig, init_seed: int, row: dict,
+                   confusions: dict | None, episodes: list[dict] | None) -> list[dict]:
+    """Every method on one (seed, shot) subset: one result record each; outcomes and confusions accumulated."""
+    out = []
+    for name, method in methods.items():
+        acc, preds, steps, n_train = _run_one(name, method, pool, task, train_rows, config, init_seed)
+        out.append(dict(row, method=name, accuracy=acc, n_train=n_train, steps=steps, note="",
+                        pretrain_touch_steps=method.pretrain_touch_steps))
+        if episodes is not None:
+            episodes.append(dict({k: row[k] for k in ("experiment", "source", "target", "object", "shot", "seed")},
+                                 method=name, rows=task.test_rows, correct=np.asarray(preds) == task.y_test))
+        if confusions is not None:
+            _add_confusion(confusions, (name, row["object"], row["shot"]), task.y_test, preds, task.classes.size)
+    return out
 
 
 def _add_confusion(confusions: dict[tuple[str, str, int], np.ndarray], key: tuple[str, str, int],
@@ -471,7 +499,10 @@ def write_results(results: pd.DataFrame, path: str | os.PathLike[str]) -> Path:
     if missing:
         raise ValueError(f"results lack columns {missing}")
     path = Path(path)
-    atomic_write_bytes(path, results.to_csv(index=False).encode())
+    out = results.copy()
+    for c in ("pretrain_seed", "pretrain_touch_steps"):  # integers, empty where a method has none
+        out[c] = pd.to_numeric(out[c]).round().astype("Int64")
+    atomic_write_bytes(path, out.to_csv(index=False).encode())
     return path
 
 
@@ -483,11 +514,16 @@ def read_results(*paths: str | os.PathLike[str]) -> pd.DataFrame:
     """
     frames = []
     for p in paths:
-        df = pd.read_csv(p, dtype={"object": str, "note": str}, keep_default_na=False, na_values={"accuracy": [""]})
+        df = pd.read_csv(p, dtype={"object": str, "note": str}, keep_default_na=False,
+                         na_values={"accuracy": [""], "pretrain_seed": [""], "pretrain_touch_steps": [""]})
+        for c in LATER_COLUMNS:
+            if c not in df.columns:
+                df[c] = np.nan
         missing = [c for c in RESULT_COLUMNS if c not in df.columns]
         if missing:
             raise ValueError(f"{p}: not a results file, lacks columns {missing}")
-        df["accuracy"] = pd.to_numeric(df["accuracy"], errors="raise")
+        for c in ("accuracy", "pretrain_seed", "pretrain_touch_steps"):
+            df[c] = pd.to_numeric(df[c], errors="raise")
         frames.append(df)
     if not frames:
         raise ValueError("no results files given")
@@ -516,3 +552,78 @@ def load_confusions(path: str | os.PathLike[str]) -> dict[tuple[str, str, int], 
             method, obj, shot = key.split("|")
             out[(method, obj, int(shot))] = np.asarray(z[key])
     return out
+
+
+# ----------------------------------------------------------------------------- per-episode outcomes
+
+#: ``pretrain_seed`` of a method that never sees a pretrained encoder (raw, scratch) in episode keys.
+NO_PRETRAIN = -1
+EPISODE_KEYS: tuple[str, ...] = ("experiment", "source", "target", "object", "method", "shot", "seed", "pretrain_seed")
+EpisodeKey = tuple[str, str, str, str, str, int, int, int]
+
+
+def episodes_path(results_csv: str | os.PathLike[str]) -> Path:
+    """The per-episode sidecar of a results CSV: ``<experiment>.csv`` → ``<experiment>_episodes.npz``."""
+    p = Path(results_csv)
+    return p.with_name(f"{p.stem}_episodes.npz")
+
+
+def write_episodes(records: Sequence[Mapping], path: str | os.PathLike[str]) -> Path:
+    """Writes per-episode outcomes (``run_task(episodes=...)`` records with ``pretrain_seed``) as ``.npz``, atomically.
+
+    Layout: one entry per result row (the ``EPISODE_KEYS`` columns; ``pretrain_seed``
+    ``NO_PRETRAIN`` where the method has none) and, flattened with ``offsets``,
+    the pool rows of its test episodes and whether each was classified correctly.
+    """
+    arrays: dict[str, np.ndarray] = {}
+    for k in ("experiment", "source", "target", "object", "method"):
+        arrays[k] = np.array([str(r[k]) for r in records], dtype=str)
+    for k in ("shot", "seed"):
+        arrays[k] = np.array([int(r[k]) for r in records], dtype=np.int64)
+    ps = [r.get("pretrain_seed") for r in records]
+    arrays["pretrain_seed"] = np.array([NO_PRETRAIN if v is None or pd.isna(v) else int(v) for v in ps], dtype=np.int64)
+    sizes = [len(r["rows"]) for r in records]
+    arrays["offsets"] = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    arrays["rows"] = np.concatenate([np.asarray(r["rows"], np.int64) for r in records] or [np.zeros(0, np.int64)])
+    arrays["correct"] = np.concatenate([np.asarray(r["correct"], bool) for r in records] or [np.zeros(0, bool)])
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    path = Path(path)
+    atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeOutcomes:
+    """Per-episode test outcomes of result rows: key (``EPISODE_KEYS``) → (pool rows, correct)."""
+
+    outcomes: Mapping[EpisodeKey, tuple[np.ndarray, np.ndarray]]
+
+    def __len__(self) -> int:
+        return len(self.outcomes)
+
+    def get(self, key: EpisodeKey) -> tuple[np.ndarray, np.ndarray] | None:
+        """(rows, correct) of one result row, or None."""
+        return self.outcomes.get(key)
+
+
+def read_episodes(*paths: str | os.PathLike[str]) -> EpisodeOutcomes:
+    """Reads ``write_episodes`` files (missing paths are skipped: results written before the sidecar existed).
+
+    Raises:
+      ValueError: a file that is not a per-episode sidecar (naming it).
+    """
+    out: dict[EpisodeKey, tuple[np.ndarray, np.ndarray]] = {}
+    for p in paths:
+        if not Path(p).is_file():
+            continue
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                cols = {k: np.asarray(z[k]) for k in (*EPISODE_KEYS, "offsets", "rows", "correct")}
+        except (KeyError, ValueError, OSError, EOFError) as e:
+            raise ValueError(f"{p}: not a per-episode outcomes file ({type(e).__name__}: {e})") from None
+        off = cols["offsets"]
+        for i in range(off.size - 1):
+            key = tuple(str(cols[k][i]) for k in EPISODE_KEYS[:5]) + tuple(int(cols[k][i]) for k in EPISODE_KEYS[5:])
+            out[key] = (cols["rows"][off[i]:off[i + 1]], cols["correct"][off[i]:off[i + 1]])  # type: ignore[index]
+    return EpisodeOutcomes(out)

@@ -14,16 +14,21 @@ validation split of the training episodes (``cmtouch.evaluate.feature_choice``).
 Raw baselines (``RAW_FEATURES``): the mean and the max over time of the raw
 63 inputs (126 numbers), and the raw last step (63).
 
-Cache: one ``.npz`` per (checkpoint sha256, data fingerprint, pooling) under a
-cache directory; the key is also stored inside the file and checked on load,
-and files are written atomically (temp file + fsync + ``os.replace``).
+Cache: one ``.npz`` per (encoder weights digest, data fingerprint) under a
+cache directory, holding every pooling from one forward pass; the key is also
+stored inside the file and checked on load, and files are written atomically
+(temp file + fsync + ``os.replace``). The digest is of the weights (and the
+input normaliser), not of a file, so identical encoders share one entry; an
+unreadable file is named in one line and recomputed.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
-from collections.abc import Mapping
+import sys
+import zipfile
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -32,12 +37,12 @@ import torch
 from torch import nn
 
 from cmtouch.data.schema import touch_input
-from cmtouch.files import atomic_write_npz, sha256_file
+from cmtouch.files import atomic_write_npz
 from cmtouch.models.touch import TOUCH_INPUT_DIM
 
 POOLINGS: tuple[str, ...] = ("last", "mean", "last+mean")
 RAW_FEATURES: tuple[str, ...] = ("mean+max", "last")
-_CACHE_VERSION = 1
+_CACHE_VERSION = 2  # 2: keyed by the weights digest, every pooling in one file
 
 
 def stack_touch_inputs(episodes: list[Mapping[str, Any]]) -> np.ndarray:
@@ -95,6 +100,60 @@ def pool(per_step: torch.Tensor, pooling: str) -> torch.Tensor:
 
 
 @torch.no_grad()
+def extract_poolings(
+    encoder: nn.Module,
+    inputs: np.ndarray,
+    *,
+    poolings: Sequence[str] = POOLINGS,
+    batch_size: int = 256,
+    device: str | torch.device = "cpu",
+    source: str | os.PathLike[str] = "",
+) -> dict[str, np.ndarray]:
+    """Runs a frozen encoder over episodes once and pools each episode every way asked.
+
+    The encoder is put in eval mode for the call and its mode restored after.
+    Every pooling comes from the same forward pass (``pool`` per batch), so
+    the values equal one ``extract_features`` call per pooling.
+
+    Args:
+      encoder: module mapping ``[B, T, 63]`` → ``[B, T, F]``.
+      inputs: ``[N, T, 63]`` touch inputs.
+      poolings: episode features to return (``POOLINGS``).
+      batch_size: episodes per forward pass.
+      device: where to run.
+      source: what the encoder is (e.g. its checkpoint path), named in errors.
+
+    Returns:
+      pooling → float32 ``[N, F]`` (``[N, 2F]`` for ``"last+mean"``).
+
+    Raises:
+      ValueError: bad shapes, unknown pooling or non-finite features (naming ``source``).
+    """
+    bad = [p for p in poolings if p not in POOLINGS]
+    if bad or not poolings:
+        raise ValueError(f"unknown pooling {bad or list(poolings)!r}; valid: {', '.join(POOLINGS)}")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    arr = _check_inputs(inputs)
+    was_training = encoder.training
+    encoder.eval()
+    chunks: dict[str, list[np.ndarray]] = {p: [] for p in poolings}
+    try:
+        encoder.to(device)
+        for start in range(0, arr.shape[0], batch_size):
+            x = torch.as_tensor(np.ascontiguousarray(arr[start : start + batch_size]), dtype=torch.float32, device=device)
+            per_step = encoder(x)
+            for p in poolings:
+                chunks[p].append(pool(per_step, p).float().cpu().numpy())
+    finally:
+        encoder.train(was_training)
+    out = {p: np.concatenate(c, axis=0).astype(np.float32, copy=False) for p, c in chunks.items()}
+    for p, feats in out.items():
+        if not np.all(np.isfinite(feats)):
+            raise ValueError(f"encoder produced non-finite features ({p} pooling) from {source or 'an unnamed encoder'}")
+    return out
+
+
 def extract_features(
     encoder: nn.Module,
     inputs: np.ndarray,
@@ -102,43 +161,13 @@ def extract_features(
     pooling: str = "last",
     batch_size: int = 256,
     device: str | torch.device = "cpu",
+    source: str | os.PathLike[str] = "",
 ) -> np.ndarray:
-    """Runs a frozen encoder over episodes and pools each episode.
-
-    The encoder is put in eval mode for the call and its mode restored after.
-
-    Args:
-      encoder: module mapping ``[B, T, 63]`` → ``[B, T, F]``.
-      inputs: ``[N, T, 63]`` touch inputs.
-      pooling: ``"last"`` or ``"mean"``.
-      batch_size: episodes per forward pass.
-      device: where to run.
-
-    Returns:
-      float32 ``[N, F]``.
-
-    Raises:
-      ValueError: bad shapes, unknown pooling or non-finite features.
-    """
+    """Features of one pooling (``extract_poolings`` with one entry); float32 ``[N, F]``."""
     if pooling not in POOLINGS:
         raise ValueError(f"unknown pooling {pooling!r}; valid: {', '.join(POOLINGS)}")
-    if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    arr = _check_inputs(inputs)
-    was_training = encoder.training
-    encoder.eval()
-    try:
-        encoder.to(device)
-        chunks = []
-        for start in range(0, arr.shape[0], batch_size):
-            x = torch.as_tensor(np.ascontiguousarray(arr[start : start + batch_size]), dtype=torch.float32, device=device)
-            chunks.append(pool(encoder(x), pooling).float().cpu().numpy())
-    finally:
-        encoder.train(was_training)
-    feats = np.concatenate(chunks, axis=0).astype(np.float32, copy=False)
-    if not np.all(np.isfinite(feats)):
-        raise ValueError("encoder produced non-finite features")
-    return feats
+    return extract_poolings(encoder, inputs, poolings=(pooling,), batch_size=batch_size, device=device,
+                            source=source)[pooling]
 
 
 def raw_features(inputs: np.ndarray, kind: str = "mean+max") -> np.ndarray:
@@ -178,11 +207,90 @@ def data_fingerprint(inputs: np.ndarray, *extra: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def cache_path(cache_dir: str | os.PathLike[str], checkpoint_sha256: str, fingerprint: str, pooling: str) -> Path:
-    """Where the features of (checkpoint, data, pooling) are cached."""
-    if pooling not in POOLINGS:
-        raise ValueError(f"unknown pooling {pooling!r}; valid: {', '.join(POOLINGS)}")
-    return Path(cache_dir) / f"{checkpoint_sha256[:16]}-{fingerprint[:16]}-{pooling}.npz"
+def weights_digest(module: nn.Module) -> str:
+    """Hex sha256 of a module's state (every parameter and buffer: name, dtype, shape, bytes).
+
+    Two modules with the same digest compute the same function (same class
+    assumed), whatever file they came from: the step-0 checkpoints of every
+    objective of one pretraining seed share it, so their features are
+    extracted once.
+    """
+    h = hashlib.sha256()
+    for name, tensor in sorted(module.state_dict().items()):
+        t = tensor.detach().to("cpu").contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.numpy().tobytes() if t.dtype != torch.bfloat16 else t.view(torch.int16).numpy().tobytes())
+    return h.hexdigest()
+
+
+def cache_path(cache_dir: str | os.PathLike[str], digest: str, fingerprint: str) -> Path:
+    """Where the features of (encoder weights, data) are cached: every pooling in one file."""
+    return Path(cache_dir) / f"{digest[:16]}-{fingerprint[:16]}.npz"
+
+
+def _read_cache(path: Path, key: tuple[str, str, int], n_rows: int) -> dict[str, np.ndarray] | None:
+    """The cached poolings, or None (after saying so in one line) when the file is unreadable.
+
+    Raises:
+      ValueError: a readable file whose stored key or row count disagrees (it is
+        not silently overwritten: something else wrote it).
+    """
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            stored = (str(z["weights_sha256"]), str(z["fingerprint"]), int(z["version"]))
+            last, mean = np.asarray(z["last"]), np.asarray(z["mean"])
+    except (zipfile.BadZipFile, EOFError, OSError, KeyError, ValueError) as e:
+        print(f"feature cache {path}: unreadable ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'empty'}); "
+              "recomputing", file=sys.stderr)
+        return None
+    if stored != key:
+        raise ValueError(f"feature cache {path} holds key {stored}, expected {key}")
+    if last.shape[0] != n_rows or mean.shape[0] != n_rows:
+        raise ValueError(f"feature cache {path} has {last.shape[0]} rows, data has {n_rows}")
+    return {"last": last, "mean": mean, "last+mean": np.concatenate([last, mean], axis=1)}
+
+
+def cached_feature_set(
+    encoder: nn.Module,
+    inputs: np.ndarray,
+    cache_dir: str | os.PathLike[str],
+    *,
+    source: str | os.PathLike[str] = "",
+    fingerprint: str | None = None,
+    batch_size: int = 256,
+    device: str | torch.device = "cpu",
+) -> dict[str, np.ndarray]:
+    """Every pooling of ``inputs`` under ``encoder``, from one forward pass, cached by the encoder's weights.
+
+    The key is :func:`weights_digest` of the whole module (input normaliser
+    included) and the data fingerprint, never a file name: a retrained
+    checkpoint gets a new key, identical weights from two files share one.
+    A truncated or empty cache file is named in one line and recomputed.
+
+    Args:
+      encoder: the frozen module ``[B, T, 63] → [B, T, F]`` (normaliser + encoder).
+      inputs: ``[N, T, 63]`` touch inputs.
+      cache_dir: directory of ``.npz`` cache files.
+      source: what the encoder is (its checkpoint path), named in errors.
+      fingerprint: data fingerprint; default ``data_fingerprint(inputs)``.
+      batch_size, device: of the forward pass on a miss.
+
+    Returns:
+      pooling → float32 features for every pooling of ``POOLINGS``.
+    """
+    digest = weights_digest(encoder)
+    fp = fingerprint if fingerprint is not None else data_fingerprint(inputs)
+    path = cache_path(cache_dir, digest, fp)
+    key = (digest, fp, _CACHE_VERSION)
+    if path.exists():
+        hit = _read_cache(path, key, int(np.asarray(inputs).shape[0]))
+        if hit is not None:
+            return hit
+    feats = extract_poolings(encoder, inputs, poolings=("last", "mean"), batch_size=batch_size, device=device,
+                             source=source)
+    atomic_write_npz(path, {"last": feats["last"], "mean": feats["mean"], "weights_sha256": np.array(digest),
+                            "fingerprint": np.array(fp), "version": np.array(_CACHE_VERSION)})
+    return {**feats, "last+mean": np.concatenate([feats["last"], feats["mean"]], axis=1)}
 
 
 def cached_features(
@@ -196,50 +304,8 @@ def cached_features(
     batch_size: int = 256,
     device: str | torch.device = "cpu",
 ) -> np.ndarray:
-    """Features of ``inputs`` under ``encoder``, reusing a cache keyed by checkpoint.
-
-    The caller guarantees ``encoder`` holds the weights of ``checkpoint``; the
-    checkpoint file's sha256 (not its name) keys the cache, so retraining into
-    the same path invalidates it.
-
-    Args:
-      encoder: the frozen encoder loaded from ``checkpoint``.
-      checkpoint: the checkpoint file.
-      inputs: ``[N, T, 63]`` touch inputs.
-      cache_dir: directory of ``.npz`` cache files.
-      pooling: ``"last"`` or ``"mean"``.
-      fingerprint: data fingerprint; default ``data_fingerprint(inputs)``.
-      batch_size: episodes per forward pass on a miss.
-      device: where to run on a miss.
-
-    Returns:
-      float32 ``[N, F]``.
-
-    Raises:
-      ValueError: a cache file whose stored key or row count disagrees (it is
-        not silently overwritten: something else wrote it).
-    """
-    ckpt_sha = sha256_file(checkpoint)
-    fp = fingerprint if fingerprint is not None else data_fingerprint(inputs)
-    path = cache_path(cache_dir, ckpt_sha, fp, pooling)
-    if path.exists():
-        with np.load(path, allow_pickle=False) as z:
-            stored = (str(z["checkpoint_sha256"]), str(z["fingerprint"]), str(z["pooling"]), int(z["version"]))
-            feats = np.asarray(z["features"])
-        if stored != (ckpt_sha, fp, pooling, _CACHE_VERSION):
-            raise ValueError(f"feature cache {path} holds key {stored}, expected {(ckpt_sha, fp, pooling, _CACHE_VERSION)}")
-        if feats.shape[0] != np.asarray(inputs).shape[0]:
-            raise ValueError(f"feature cache {path} has {feats.shape[0]} rows, data has {np.asarray(inputs).shape[0]}")
-        return feats
-    feats = extract_features(encoder, inputs, pooling=pooling, batch_size=batch_size, device=device)
-    atomic_write_npz(
-        path,
-        {
-            "features": feats,
-            "checkpoint_sha256": np.array(ckpt_sha),
-            "fingerprint": np.array(fp),
-            "pooling": np.array(pooling),
-            "version": np.array(_CACHE_VERSION),
-        },
-    )
-    return feats
+    """One pooling of :func:`cached_feature_set` (``checkpoint`` names the encoder in errors)."""
+    if pooling not in POOLINGS:
+        raise ValueError(f"unknown pooling {pooling!r}; valid: {', '.join(POOLINGS)}")
+    return cached_feature_set(encoder, inputs, cache_dir, source=checkpoint, fingerprint=fingerprint,
+                              batch_size=batch_size, device=device)[pooling]

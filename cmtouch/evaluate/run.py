@@ -4,14 +4,34 @@
 call: it reads the datasets (:func:`load_pool`), finds each method's pretrained
 checkpoint (:func:`find_checkpoint`), builds the methods' features or encoder
 recipes (:func:`build_methods`), runs the experiment of
-:mod:`cmtouch.evaluate.experiments` and writes ``out/<experiment>.csv``.
+:mod:`cmtouch.evaluate.experiments` and writes ``out/<experiment>.csv`` and,
+beside it, every test episode's outcome (``out/<experiment>_episodes.npz``,
+:func:`cmtouch.evaluate.experiments.write_episodes`), which the verdicts resample.
 
 Methods: the seven objectives (``l3 cmdc tcn cmc cpc cpc_h gen``) on frozen
 features of their pretrained checkpoints, and the baselines (:data:`BASELINES`)
 ``raw`` (mean and max over time of the inputs), ``scratch`` (encoder + MLP from
-random init on the few-shot labels) and ``random`` (frozen randomly initialised
-encoder); optionally ``<objective>+finetune``, ``<objective>+linear`` and
-``<objective>+knn``.
+random init on the few-shot labels) and ``random`` (reported as
+``random-frozen``); optionally ``<objective>+finetune``, ``<objective>+linear``
+and ``<objective>+knn``.
+
+The random encoder (one definition): the untrained touch encoder of the same
+source run and pretraining seed — the step-0 checkpoint every pretraining run
+keeps (the same touch init for every objective of a seed), frozen. Without
+any checkpoint of that run it is the same init rebuilt from the seed
+(:func:`untrained_encoder`, tested equal to step 0).
+
+The input rule (one for every encoder: objectives, the random encoder,
+scratch, fine-tuning): touch inputs are standardised with the statistics of
+the *target* task's label-free training episodes — the few-shot pool's
+training split (the target classes' episodes, no labels, never a test
+episode). Raw mean + max features need none (they are invariant to per-channel
+affine maps), so the rule is fair to them. In within and pose the target pool
+is the pretraining set, whose statistics the checkpoints already carry. Where
+source and target differ (unseen, cross) every frozen encoder is also
+reported under the *source* (pretraining) set's statistics as
+``<method>~src`` (:data:`SOURCE_STATS`); scratch never sees the source, so it
+has the target rule only.
 
 Input layout (read by :func:`load_pool` and :func:`find_checkpoint`):
 * ``data/<props|ycb>/`` holds the dataset's TFRecords
@@ -36,23 +56,24 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+import torch
 from torch import nn
 
 from cmtouch.data.objects import OBJECT_SETS
 from cmtouch.data.splits import SHOTS
 from cmtouch.evaluate import experiments as ex
-from cmtouch.evaluate.features import cached_features, raw_features, stack_touch_inputs
-from cmtouch.evaluate.fewshot import FewShotConfig, random_encoder_features
+from cmtouch.evaluate.features import cached_feature_set, raw_features, stack_touch_inputs
+from cmtouch.evaluate.fewshot import FewShotConfig
+from cmtouch.models.touch import PAPER_HIDDEN, Normalizer
 from cmtouch.pretrain_plan import run_dir
-from cmtouch.seeding import derive_seed
 
 if TYPE_CHECKING:
     import pandas as pd
 
-    from cmtouch.models.touch import Normalizer
-
 BASELINES: tuple[str, ...] = ("raw", "scratch", "random")
 BASELINES_WITHOUT_PRETRAINING = ("raw", "scratch")  # their results do not depend on a pretraining seed
+RANDOM = "random-frozen"  # the random encoder's result name
+SOURCE_STATS = "~src"  # suffix of a frozen encoder under the source set's input statistics (module doc)
 
 
 def canonical_method(name: str) -> str:
@@ -103,20 +124,64 @@ def find_checkpoint(root: str | Path, objective: str, dataset: str, subset: str,
     return path
 
 
-def load_frozen_encoder(ckpt: Path) -> nn.Module:
-    """Normaliser + pretrained encoder as one module ``[B, T, 63] → [B, T, 128]``."""
-    from cmtouch.train import load_encoder
+@dataclasses.dataclass(frozen=True)
+class SourceEncoder:
+    """A touch encoder of one source run, without an input normaliser, and what is known of its training.
+
+    Attributes:
+      encoder: the ``TouchEncoder`` (eval mode), ``[B, T, 63] → [B, T, F]`` on standardised inputs.
+      source_stats: the pretraining set's input statistics (its checkpoint's normaliser).
+      touch_steps: touch steps it was pretrained on (step × batch × sequence length; 0 untrained).
+      label: where it came from (a checkpoint path), named in errors.
+    """
+
+    encoder: nn.Module
+    source_stats: Normalizer
+    touch_steps: int
+    label: str
+
+    def frozen(self, stats: Normalizer) -> nn.Module:
+        """The encoder behind ``stats``: one module ``[B, T, 63] → [B, T, F]``."""
+        return nn.Sequential(stats, self.encoder).eval()
+
+
+def load_source_encoder(ckpt: Path) -> SourceEncoder:
+    """The touch encoder of a checkpoint, its normaliser and its pretraining budget."""
+    from cmtouch.train import load_checkpoint, load_encoder
 
     encoder, normalizer = load_encoder(ckpt)
-    return nn.Sequential(normalizer, encoder).eval()
+    meta = load_checkpoint(ckpt)
+    cfg = meta["config"]
+    return SourceEncoder(encoder, normalizer, int(meta["step"]) * int(cfg["batch_size"]) * int(cfg["seq_len"]), str(ckpt))
+
+
+def load_frozen_encoder(ckpt: Path) -> nn.Module:
+    """Normaliser + pretrained encoder as one module ``[B, T, 63] → [B, T, 128]`` (the checkpoint's own statistics)."""
+    enc = load_source_encoder(ckpt)
+    return enc.frozen(enc.source_stats)
+
+
+def untrained_encoder(pretrain_seed: int, source_stats: Normalizer, hidden: Sequence[int] = PAPER_HIDDEN) -> SourceEncoder:
+    """The touch init of every pretraining run with ``pretrain_seed``, rebuilt without a checkpoint.
+
+    ``cmtouch.train`` seeds torch with the run's seed and builds the touch
+    encoder first, so this equals the touch weights of the step-0 checkpoint
+    of that seed (tested); it stands in only where no such checkpoint exists.
+    """
+    from cmtouch.models.touch import TouchEncoder
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(pretrain_seed))
+        encoder = TouchEncoder(source_stats.dim, tuple(hidden))
+    return SourceEncoder(encoder.eval(), source_stats, 0, f"untrained touch encoder of pretraining seed {pretrain_seed}")
 
 
 def scratch_factory(norm: Normalizer) -> Callable[[], nn.Module]:
     """Factory of a randomly initialised (paper init) TouchEncoder behind a fixed input normaliser.
 
     Args:
-      norm: the input normaliser; by the one normalisation rule (module doc)
-        the statistics of the *source* (pretraining) set's training episodes.
+      norm: the input normaliser; by the input rule (module doc) the target
+        task's label-free training statistics.
 
     Each call builds a fresh encoder from the current torch RNG.
     """
@@ -128,30 +193,9 @@ def scratch_factory(norm: Normalizer) -> Callable[[], nn.Module]:
     return make
 
 
-def source_normalizer(checkpoint: Callable[[str], Path] | None, objectives: Sequence[str],
-                      source_inputs: np.ndarray | None) -> Normalizer:
-    """The input normaliser of the source set, shared by every method of an experiment.
-
-    The rule (one for all methods, every experiment): touch inputs are
-    standardised with the statistics of the *pretraining* set's training
-    episodes. Pretrained encoders carry them in their checkpoint; the random
-    encoder and scratch take the same statistics (from any objective's
-    checkpoint of that source, else computed from ``source_inputs``, the
-    source set's training episodes).
-    """
-    from cmtouch.models.touch import Normalizer
-
-    if checkpoint is not None:
-        for name in objectives:
-            try:
-                from cmtouch.train import load_encoder
-
-                return load_encoder(checkpoint(name))[1]
-            except FileNotFoundError:
-                continue
-    if source_inputs is None:
-        raise ValueError("source_normalizer: no checkpoint of the source set and no source episodes given")
-    return Normalizer.from_arrays(list(source_inputs))
+def target_statistics(inputs: np.ndarray) -> Normalizer:
+    """The input rule's statistics: per-dimension mean/std over every step of the target's training episodes."""
+    return Normalizer.from_arrays(list(np.asarray(inputs)))
 
 
 def load_pool(data_dir: str | Path, dataset: str, *, verify: bool = True, allow_incomplete: bool = False) -> ex.EpisodePool:
@@ -196,79 +240,89 @@ def variant_name(method: str, pooling: str, headline: str) -> str:
     return method if pooling == headline else f"{method}@{pooling}"
 
 
+@dataclasses.dataclass(frozen=True)
+class Inputs:
+    """How ``build_methods`` reads one target: its statistics and the variants to add.
+
+    Attributes:
+      target_stats: the input rule's statistics (the target task's training episodes).
+      source_variant: also report every frozen encoder as ``<method>~src`` under the source statistics.
+      poolings: episode features; the first is the headline (plain names), the
+        others are named ``<method>@<pooling>`` (and ``raw@last`` joins ``raw``).
+      scratch_poolings: poolings scratch trains with (empty: the headline only; it is the costly baseline).
+    """
+
+    target_stats: Normalizer
+    source_variant: bool
+    poolings: tuple[str, ...]
+    scratch_poolings: tuple[str, ...] = ()
+
+
 def build_methods(
     names: Sequence[str],
     pool: ex.EpisodePool,
-    checkpoint: Callable[[str], Path] | None,
+    encoders: Callable[[str], SourceEncoder] | None,
+    random_encoder: Callable[[], SourceEncoder] | None,
+    inputs: Inputs,
     *,
     cache_dir: Path,
-    poolings: Sequence[str],
     device: str,
-    root_seed: int,
     finetune: bool,
     probes: bool,
-    normalizer,
-    random_checkpoint: Path | None = None,
-    scratch_poolings: Sequence[str] | None = None,
 ) -> dict[str, ex.Method]:
     """Method name → features / encoder recipe on ``pool``.
 
     Args:
       names: canonical method names (objectives and baselines).
       pool: the target episodes.
-      checkpoint: objective → checkpoint path (pretraining set fixed by the caller).
-      cache_dir: feature cache.
-      poolings: episode features to evaluate; the first is the headline
-        (plain method names), the others are named ``<method>@<pooling>``.
-        With more than one, the raw last step (``raw@last``) joins ``raw``.
+      encoders: objective → its pretrained encoder (pretraining set and seed fixed by the caller).
+      random_encoder: the random encoder of that source and seed (module doc).
+      inputs: the input rule's statistics, the variants, the poolings.
+      cache_dir: feature cache (every frozen encoder's features, the random encoder's included).
       device: torch device.
-      root_seed: seeds the random-encoder baseline when it has no checkpoint.
       finetune: add ``<objective>+finetune``.
       probes: add ``<objective>+linear`` and ``<objective>+knn``.
-      normalizer: the source set's input normaliser (``source_normalizer``), for scratch and the random encoder.
-      random_checkpoint: the untrained (step-0) checkpoint of the source set:
-        the frozen random encoder with the very init the objectives started
-        from; None builds a fresh paper-init encoder instead.
-      scratch_poolings: poolings scratch trains with (default: the headline only; it is the costly baseline).
-
-    Returns:
-      The methods.
     """
     assert pool.inputs is not None
-    headline = poolings[0]
+    headline = inputs.poolings[0]
     methods: dict[str, ex.Method] = {}
     for name in names:
-        if name == "raw":
+        if name == "raw":  # no normaliser: mean and max commute with per-channel affine maps
             methods["raw"] = ex.FrozenFeatures(raw_features(pool.inputs, "mean+max"))
-            if len(poolings) > 1:
+            if len(inputs.poolings) > 1:
                 methods["raw@last"] = ex.FrozenFeatures(raw_features(pool.inputs, "last"))
         elif name == "scratch":
-            for p in scratch_poolings or [headline]:
-                methods[variant_name("scratch", p, headline)] = ex.TrainedEncoder(scratch_factory(normalizer), pooling=p)
-        elif name == "random":
-            frozen = load_frozen_encoder(random_checkpoint) if random_checkpoint is not None else None
-            for p in poolings:
-                if random_checkpoint is not None and frozen is not None:
-                    feats = cached_features(frozen, random_checkpoint, pool.inputs, cache_dir, pooling=p, device=device)
-                else:
-                    feats = random_encoder_features(scratch_factory(normalizer), pool.inputs, pooling=p, device=device,
-                                                    seed=derive_seed(root_seed, "random-encoder"))
-                methods[variant_name("random-frozen", p, headline)] = ex.FrozenFeatures(feats)
+            for p in inputs.scratch_poolings or (headline,):
+                methods[variant_name("scratch", p, headline)] = ex.TrainedEncoder(scratch_factory(inputs.target_stats), pooling=p)
         else:
-            assert checkpoint is not None
-            ckpt = checkpoint(name)
-            encoder = load_frozen_encoder(ckpt)
-            for p in poolings:
-                feats = cached_features(encoder, ckpt, pool.inputs, cache_dir, pooling=p, device=device)
-                methods[variant_name(name, p, headline)] = ex.FrozenFeatures(feats)
-                if p != headline:
-                    continue
-                if probes:
-                    methods[f"{name}+linear"] = ex.FrozenFeatures(feats, "linear")
-                    methods[f"{name}+knn"] = ex.FrozenFeatures(feats, "knn")
-                if finetune:
-                    methods[f"{name}+finetune"] = ex.TrainedEncoder(lambda e=encoder: copy.deepcopy(e), pooling=p)
+            is_random = name == "random"
+            if (random_encoder if is_random else encoders) is None:
+                raise ValueError(f"method {name!r} needs pretraining checkpoints")
+            enc = random_encoder() if is_random else encoders(name)
+            methods.update(_frozen_methods(RANDOM if is_random else name, enc, pool, inputs, cache_dir, device,
+                                           probes=probes and not is_random, finetune=finetune and not is_random))
     return methods
+
+
+def _frozen_methods(name: str, enc: SourceEncoder, pool: ex.EpisodePool, inputs: Inputs, cache_dir: Path, device: str,
+                    *, probes: bool, finetune: bool) -> dict[str, ex.Method]:
+    """One frozen encoder's methods: every pooling under the target rule, the headline under the source rule."""
+    assert pool.inputs is not None
+    headline, budget = inputs.poolings[0], enc.touch_steps
+    module = enc.frozen(inputs.target_stats)
+    feats = cached_feature_set(module, pool.inputs, cache_dir, source=enc.label, device=device)
+    out: dict[str, ex.Method] = {variant_name(name, p, headline): ex.FrozenFeatures(feats[p], pretrain_touch_steps=budget)
+                                 for p in inputs.poolings}
+    if inputs.source_variant:
+        src = cached_feature_set(enc.frozen(enc.source_stats), pool.inputs, cache_dir, source=enc.label, device=device)
+        out[name + SOURCE_STATS] = ex.FrozenFeatures(src[headline], pretrain_touch_steps=budget)
+    if probes:
+        out[f"{name}+linear"] = ex.FrozenFeatures(feats[headline], "linear", pretrain_touch_steps=budget)
+        out[f"{name}+knn"] = ex.FrozenFeatures(feats[headline], "knn", pretrain_touch_steps=budget)
+    if finetune:
+        out[f"{name}+finetune"] = ex.TrainedEncoder(lambda m=module: copy.deepcopy(m), pooling=headline,
+                                                    pretrain_touch_steps=budget)
+    return out
 
 
 def _family(method: str) -> str:
@@ -296,8 +350,9 @@ def run_experiment(
     pretrain_seeds: Sequence[int] = (0,),
     feature_variants: bool = False,
     scratch_variants: bool = False,
+    source_variants: bool = True,
 ):
-    """Runs one experiment over ``methods`` and writes ``out/<experiment>.csv``.
+    """Runs one experiment over ``methods``; writes ``out/<experiment>.csv`` and its per-episode sidecar.
 
     Args:
       experiment: one of :data:`cmtouch.evaluate.experiments.EXPERIMENTS`.
@@ -306,19 +361,23 @@ def run_experiment(
       checkpoints: pretraining root (``<objective>/<dataset>-<set>[-seed<N>]/ckpt-*.pt``).
       out: results directory.
       datasets: restrict to these datasets (default both).
-      shots, seeds, config, root_seed: the few-shot protocol. ``config.pooling``
+      shots, seeds, config, root_seed: the few-shot protocol. Few-shot seed s draws
+        the same subsets and classifier inits under every pretraining seed
+        (pretraining and few-shot seeds are crossed factors). ``config.pooling``
         "auto" takes the headline feature chosen on validation episodes
         (``feature_choice``): the within experiment chooses it, the others read it.
       cache: feature cache (default ``out/features``).
       finetune, probes: add the fine-tuned and probe variants.
       progress: show progress bars.
       pretrain_steps: the checkpoint step to evaluate (None: each run's configured final step).
-      pretrain_seeds: pretraining seeds to evaluate; results carry a
-        ``pretrain_seed`` column (raw and scratch, which never see a
-        pretrained encoder, are run once and paired with every seed).
+      pretrain_seeds: pretraining seeds to evaluate; results carry a ``pretrain_seed``
+        column. Raw and scratch never see a pretrained encoder: they run once,
+        with an empty ``pretrain_seed``.
       feature_variants: also report every other pooling as ``<method>@<pooling>`` (and ``raw@last``),
         on the first pretraining seed.
       scratch_variants: scratch trains under every pooling too (costly).
+      source_variants: in unseen and cross, also report every frozen encoder
+        under the source set's input statistics (``<method>~src``, module doc).
 
     Returns:
       ``(results DataFrame, pose confusions dict)``.
@@ -332,65 +391,83 @@ def run_experiment(
     cache = Path(cache) if cache is not None else out / "features"
     datasets = list(datasets or ex.DATASETS)
     names = list(methods)
-    objectives = [n for n in names if n not in BASELINES]
-    loaded: dict[str, ex.EpisodePool] = {}
-
-    def pool_of(dataset: str) -> ex.EpisodePool:  # each dataset is read (and verified) once per call
-        if dataset not in loaded:
-            loaded[dataset] = load_pool(data, dataset)
-        return loaded[dataset]
-
+    objectives = tuple(n for n in names if n not in BASELINES)
+    pool_of = _PoolReader(Path(data))
     if config.pooling == "auto":
-        if experiment == "within":
-            headline = _choose_headline(pool_of, datasets, objectives, checkpoints, pretrain_steps, cache, shots, seeds,
-                                        config, root_seed, out)
-        else:
-            headline = feature_choice.read_choice(out)
+        headline = (_choose_headline(pool_of, datasets, objectives, checkpoints, pretrain_steps, cache, shots, seeds,
+                                     config, root_seed, out) if experiment == "within" else feature_choice.read_choice(out))
         config = dataclasses.replace(config, pooling=headline)
-    poolings = [config.pooling] + ([p for p in POOLINGS if p != config.pooling] if feature_variants else [])
+    poolings = (config.pooling,) + (tuple(p for p in POOLINGS if p != config.pooling) if feature_variants else ())
+    source = _MethodSource(checkpoints, objectives, pretrain_steps, pretrain_seeds[0], cache, poolings, config.device,
+                           finetune, probes, scratch_variants, source_variants)
+    confusions: dict = {}
     run_kw = dict(shots=shots, seeds=seeds, config=config, root_seed=root_seed, progress=progress)
-    source = _MethodSource(checkpoints, tuple(objectives), pretrain_steps, pretrain_seeds[0], cache, tuple(poolings),
-                           config.device, root_seed, finetune, probes, scratch_variants)
-    methods_for = source.methods
-
-    def over_seeds(run_one: Callable[[int, list[str]], pd.DataFrame]) -> pd.DataFrame:
-        return _over_seeds(run_one, names, pretrain_seeds)
-
-    frames, confusions = [], {}
-    if experiment == "within":
-        for ds in datasets:
-            pool = pool_of(ds)
-            frames.append(over_seeds(lambda seed, use: ex.run_within(
-                pool, methods_for(pool, ds, "all", seed, use, _train_rows(pool)), **run_kw)))
-    elif experiment == "unseen":
-        for ds in datasets:
-            pool = load_pool(data, ds)
-            frames.append(over_seeds(lambda seed, use: ex.run_unseen(pool, {
-                src: methods_for(pool, ds, src, seed, use, _train_rows(pool, OBJECT_SETS[ds][src]))
-                for src in ("set1", "set2")}, **run_kw)))
-    elif experiment == "cross":
-        for src in datasets:
-            tgt = "ycb" if src == "props" else "props"
-            pool = load_pool(data, tgt)
-            source_rows = lambda src=src: _train_rows(load_pool(data, src))()  # noqa: E731 (only without checkpoints)
-            frames.append(over_seeds(lambda seed, use: ex.run_cross(
-                src, pool, methods_for(pool, src, "all", seed, use, source_rows), **run_kw)))
-    elif experiment == "pose":
-        pool = load_pool(data, "ycb")
-
-        def pose_one(seed: int, use: list[str]) -> pd.DataFrame:
-            conf = confusions if seed == pretrain_seeds[0] else None
-            return ex.run_pose(pool, methods_for(pool, "ycb", "all", seed, use, _train_rows(pool)),
-                               confusions=conf, **run_kw)
-
-        frames.append(over_seeds(pose_one))
-    else:
-        raise ValueError(f"unknown experiment {experiment!r}; valid: {', '.join(ex.EXPERIMENTS)}")
+    records: list[dict] = []
+    frames = [_over_seeds(run_one, names, pretrain_seeds, records)
+              for run_one in _runs(experiment, datasets, pool_of, source, run_kw, confusions)]
     results = pd.concat(frames, ignore_index=True)
-    ex.write_results(results, out / f"{experiment}.csv")
+    csv = ex.write_results(results, out / f"{experiment}.csv")
+    ex.write_episodes(records, ex.episodes_path(csv))
     if confusions:
         ex.save_confusions(confusions, out / f"{experiment}_confusion.npz")
     return results, confusions
+
+
+class _PoolReader:
+    """Each dataset read (and verified) once per ``run_experiment`` call."""
+
+    def __init__(self, data: Path) -> None:
+        self.data, self.loaded = data, {}
+
+    def __call__(self, dataset: str) -> ex.EpisodePool:
+        if dataset not in self.loaded:
+            self.loaded[dataset] = load_pool(self.data, dataset)
+        return self.loaded[dataset]
+
+
+RunOne = Callable[[int, list[str], list[dict]], "pd.DataFrame"]  # (pretraining seed, methods, episode records) → results
+
+
+def _runs(experiment: str, datasets: Sequence[str], pool_of: _PoolReader, source: _MethodSource, run_kw: dict,
+          confusions: dict) -> list[RunOne]:
+    """One runner per block of the experiment: within / unseen per dataset, cross per source, pose once."""
+    def train(dataset: str, classes: Sequence[int] | None = None) -> np.ndarray:
+        return train_inputs(pool_of(dataset), classes)
+
+    def within(ds: str) -> RunOne:
+        pool = pool_of(ds)
+        return lambda seed, use, eps: ex.run_within(
+            pool, source.methods(pool, ds, "all", seed, use, train(ds), lambda: train(ds)), episodes=eps, **run_kw)
+
+    def unseen(ds: str) -> RunOne:
+        pool, sets = pool_of(ds), OBJECT_SETS[ds]
+        return lambda seed, use, eps: ex.run_unseen(pool, {
+            src: source.methods(pool, ds, src, seed, use, train(ds, sets[tgt]), lambda src=src: train(ds, sets[src]),
+                                source_variant=True)
+            for src, tgt in (("set1", "set2"), ("set2", "set1"))}, episodes=eps, **run_kw)
+
+    def cross(src: str) -> RunOne:
+        tgt = "ycb" if src == "props" else "props"
+        pool = pool_of(tgt)
+        return lambda seed, use, eps: ex.run_cross(
+            src, pool, source.methods(pool, src, "all", seed, use, train(tgt), lambda: train(src), source_variant=True),
+            episodes=eps, **run_kw)
+
+    def pose() -> RunOne:
+        pool = pool_of("ycb")
+        return lambda seed, use, eps: ex.run_pose(
+            pool, source.methods(pool, "ycb", "all", seed, use, train("ycb"), lambda: train("ycb")),
+            confusions=confusions if seed == source.first_seed else None, episodes=eps, **run_kw)
+
+    if experiment == "within":
+        return [within(ds) for ds in datasets]
+    if experiment == "unseen":
+        return [unseen(ds) for ds in datasets]
+    if experiment == "cross":
+        return [cross(src) for src in datasets]
+    if experiment == "pose":
+        return [pose()]
+    raise ValueError(f"unknown experiment {experiment!r}; valid: {', '.join(ex.EXPERIMENTS)}")
 
 
 def _checkpoints_of(root: Path | None, dataset: str, subset: str, seed: int,
@@ -399,15 +476,31 @@ def _checkpoints_of(root: Path | None, dataset: str, subset: str, seed: int,
     return lambda objective: find_checkpoint(root, objective, dataset, subset, step, seed)
 
 
-def _untrained_checkpoint(root: Path | None, objectives: Sequence[str], dataset: str, subset: str,
-                          seed: int) -> Path | None:
-    """The step-0 checkpoint of the first objective that kept one: the init every objective started from."""
-    for objective in objectives:
-        try:
-            return find_checkpoint(root, objective, dataset, subset, 0, seed)
-        except FileNotFoundError:
-            continue
-    return None
+def random_encoder_of(root: Path | None, objectives: Sequence[str], dataset: str, subset: str, seed: int,
+                      source_inputs: Callable[[], np.ndarray]) -> SourceEncoder:
+    """The random encoder of (source, pretraining seed): its step-0 checkpoint (module doc).
+
+    The step-0 checkpoint of the first objective that has one is taken (every
+    objective of a seed starts from the same touch init). Without any
+    checkpoint of that run the init is rebuilt from the seed, its source
+    statistics computed from ``source_inputs``.
+
+    Raises:
+      FileNotFoundError: the run has checkpoints but none kept step 0 (pretrained before every run kept it).
+    """
+    from cmtouch.objectives.registry import OBJECTIVES
+    from cmtouch.train import list_checkpoints
+
+    candidates = list(dict.fromkeys([*objectives, *OBJECTIVES])) if root is not None else []
+    runs = [run_dir(root, o, dataset, subset, seed) for o in candidates]
+    for objective, d in zip(candidates, runs):
+        if any(step == 0 for step, _ in list_checkpoints(d)):
+            return load_source_encoder(find_checkpoint(root, objective, dataset, subset, 0, seed))
+    trained = [d for d in runs if list_checkpoints(d)]
+    if trained:
+        raise FileNotFoundError(f"{trained[0]}: no step-0 checkpoint (ckpt-00000000.pt) for the random encoder of "
+                                f"{dataset}:{subset} seed {seed}; every run keeps step 0 now: rerun its pretraining")
+    return untrained_encoder(seed, Normalizer.from_arrays(list(source_inputs())))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -421,58 +514,69 @@ class _MethodSource:
     cache: Path
     poolings: tuple[str, ...]  # the headline first
     device: str
-    root_seed: int
     finetune: bool
     probes: bool
     scratch_variants: bool
+    source_variants: bool  # unseen / cross: the source-statistics rule beside the headline
 
     def methods(self, pool: ex.EpisodePool, dataset: str, subset: str, seed: int, use: list[str],
-                source_inputs: Callable[[], np.ndarray]) -> dict[str, ex.Method]:
+                target_inputs: np.ndarray, source_inputs: Callable[[], np.ndarray], *,
+                source_variant: bool = False) -> dict[str, ex.Method]:
         """``build_methods`` for ``use`` on ``pool``, pretrained on (dataset, subset) with ``seed``.
 
-        ``source_inputs`` gives the source set's training inputs, read only when
-        there is no checkpoint to take the input normaliser from.
+        ``target_inputs`` are the target task's training episodes (the input
+        rule's statistics); ``source_inputs`` gives the source set's, read only
+        when no checkpoint carries them.
         """
-        ck = _checkpoints_of(self.checkpoints, dataset, subset, seed, self.pretrain_steps) if self.objectives else None
-        norm = source_normalizer(ck, self.objectives, None if self.objectives else source_inputs())
+        ck = _checkpoints_of(self.checkpoints, dataset, subset, seed, self.pretrain_steps)
         # Feature variants on the first pretraining seed only (the headline runs on every seed).
-        seed_poolings = list(self.poolings if seed == self.first_seed else self.poolings[:1])
-        random_ckpt = _untrained_checkpoint(self.checkpoints, self.objectives, dataset, subset, seed) if "random" in use else None
-        return build_methods(use, pool, ck, cache_dir=self.cache, poolings=seed_poolings, device=self.device,
-                             root_seed=self.root_seed, finetune=self.finetune, probes=self.probes, normalizer=norm,
-                             random_checkpoint=random_ckpt, scratch_poolings=seed_poolings if self.scratch_variants else None)
+        poolings = self.poolings if seed == self.first_seed else self.poolings[:1]
+        inputs = Inputs(target_statistics(target_inputs), source_variant and self.source_variants, poolings,
+                        poolings if self.scratch_variants else ())
+        return build_methods(
+            use, pool, (lambda name: load_source_encoder(ck(name))) if self.objectives else None,
+            lambda: random_encoder_of(self.checkpoints, self.objectives, dataset, subset, seed, source_inputs),
+            inputs, cache_dir=self.cache, device=self.device, finetune=self.finetune, probes=self.probes)
 
 
-def _over_seeds(run_one: Callable[[int, list[str]], pd.DataFrame], names: Sequence[str],
-                pretrain_seeds: Sequence[int]) -> pd.DataFrame:
-    """``run_one(seed, methods)`` on every pretraining seed; the baselines that never see one run only on the first."""
+def _over_seeds(run_one: RunOne, names: Sequence[str], pretrain_seeds: Sequence[int], records: list[dict]) -> pd.DataFrame:
+    """``run_one`` on every pretraining seed; raw and scratch, which never see one, run once with an empty seed.
+
+    Episode records of every run are appended to ``records`` with their ``pretrain_seed`` (None for raw and scratch).
+    """
     import pandas as pd
 
     frames = []
     for i, seed in enumerate(pretrain_seeds):
         use = list(names) if i == 0 else [n for n in names if n not in BASELINES_WITHOUT_PRETRAINING]
-        if use:
-            frames.append(run_one(seed, use).assign(pretrain_seed=seed))
-    first = frames[0]
-    fixed = first[first["method"].map(_family).isin(BASELINES_WITHOUT_PRETRAINING)]
-    frames += [fixed.assign(pretrain_seed=seed) for seed in pretrain_seeds[1:]]
+        if not use:
+            continue
+        episodes: list[dict] = []
+        df = run_one(seed, use, episodes)
+        fixed = df["method"].map(_family).isin(BASELINES_WITHOUT_PRETRAINING)
+        frames.append(df.assign(pretrain_seed=np.where(fixed, np.nan, float(seed))))
+        records += [dict(r, pretrain_seed=None if _family(r["method"]) in BASELINES_WITHOUT_PRETRAINING else seed)
+                    for r in episodes]
     return pd.concat(frames, ignore_index=True)
 
 
-def _train_rows(pool: ex.EpisodePool, classes: Sequence[int] | None = None) -> Callable[[], np.ndarray]:
-    """A reader of ``pool``'s training inputs (of ``classes`` only, if given)."""
-    def rows() -> np.ndarray:
-        keep = ~np.asarray(pool.is_test)
-        if classes is not None:
-            keep &= np.isin(np.asarray(pool.object_id), list(classes))
-        assert pool.inputs is not None
-        return pool.inputs[keep]
-    return rows
+def train_inputs(pool: ex.EpisodePool, classes: Sequence[int] | None = None) -> np.ndarray:
+    """``pool``'s training inputs (of ``classes`` only, if given): never a test episode, no labels needed beyond the task's."""
+    keep = ~np.asarray(pool.is_test)
+    if classes is not None:
+        keep &= np.isin(np.asarray(pool.object_id), list(classes))
+    assert pool.inputs is not None
+    return pool.inputs[keep]
 
 
 def _choose_headline(pool_of, datasets, objectives, checkpoints, pretrain_steps, cache, shots, seeds, config, root_seed,
                      out) -> str:
-    """Chooses the headline pooling on validation carves of each dataset's training episodes (never test)."""
+    """Chooses the headline pooling on validation carves of each dataset's training episodes (never test).
+
+    On the first pretraining seed's checkpoints (a mild winner's curse for the
+    scores of that seed, said in the findings); every pooling of an encoder
+    comes from one pass, the features the within run then reads from the cache.
+    """
     import pandas as pd
 
     from cmtouch.evaluate import feature_choice
@@ -484,13 +588,14 @@ def _choose_headline(pool_of, datasets, objectives, checkpoints, pretrain_steps,
     for ds in datasets:
         pool = pool_of(ds)
         assert pool.inputs is not None
+        stats = target_statistics(train_inputs(pool))
         ck = _checkpoints_of(checkpoints, ds, "all", 0, pretrain_steps)
         by_pooling: dict[str, dict[str, np.ndarray]] = {p: {} for p in POOLINGS}
         for obj in objectives:
-            path = ck(obj)
-            encoder = load_frozen_encoder(path)
+            enc = load_source_encoder(ck(obj))
+            feats = cached_feature_set(enc.frozen(stats), pool.inputs, cache, source=enc.label, device=config.device)
             for p in POOLINGS:
-                by_pooling[p][obj] = cached_features(encoder, path, pool.inputs, cache, pooling=p, device=config.device)
+                by_pooling[p][obj] = feats[p]
         frames.append(feature_choice.validation_results(
             pool, by_pooling, shots=list(shots), seeds=seeds, config=_replace_pooling(config), root_seed=root_seed))
     validation = pd.concat(frames, ignore_index=True)

@@ -1,18 +1,41 @@
-"""Summary statistics and the paired-bootstrap verdict rule (SPEC §6).
+"""Summary statistics and the verdict rule over the whole design (SPEC §6, issue 18).
 
 * ``summarize``: mean, sample std and a t-based 95% confidence interval over
   seeds (``mean ± t_{0.975, n-1} · s / sqrt(n)``).
-* ``paired_bootstrap``: percentile bootstrap CI of the mean of ``a − b`` over
-  matched cells (same seed, shot, object, ...), resampling cells with
-  replacement, seeded so the same inputs give the same interval.
-* ``verdict``: "confirmed" if the CI lies above 0, "refuted" if below 0,
-  "inconclusive" otherwise; ``best_verdict`` combines one-vs-each-other
-  comparisons ("best" = better than every other method by that rule).
+* ``crossed_interval``: the t interval of the grand mean of a paired difference
+  ``d[p, s, e]`` over *crossed* random factors — pretraining seeds (P),
+  few-shot seeds (S) and test episodes (E) — from the mean squares of the
+  balanced array (``mean_squares``), see "The estimator" below.
+* ``verdict`` / ``design_verdict``: "confirmed" if the CI lies above 0, "refuted"
+  if below 0; otherwise "insufficient replication" when the level that
+  dominates the variance has fewer than ``MIN_UNITS`` units, else
+  "inconclusive". A factor the comparison depends on with a single level
+  (one pretraining seed, one few-shot seed) cannot be estimated: "insufficient
+  replication" whatever the mean. ``best_verdict`` combines
+  one-vs-each-other comparisons ("best" = better than every other method).
+
+The estimator. For a balanced array over factors ``F1, …, Fk`` (P first,
+the anchor) with N cells, the variance of the grand mean under the crossed
+random-effects model is ``Σ_T σ²_T / L_T`` over every term T (main effects
+and interactions; ``L_T`` the product of T's level counts). Grouping the
+terms by their last factor, ``N · Var = Σ_j B_j`` with
+``B_j = Σ_{U ⊆ {F1..F(j-1)}} (−1)^|U| E[MS_{Fj ∪ U}]``: ``B_1 = E[MS_P]``
+(everything that varies with the pretraining seed, interactions and
+residual included), ``B_2 = E[MS_S − MS_PS]`` (the few-shot-seed effects the
+anchor misses) and ``B_3 = E[MS_E − MS_PE − MS_SE + MS_PSE]`` (the
+test-episode effects). Each ``B_j`` (j > 1) is a non-negative multiple of a
+variance component; its estimate is truncated at 0. The t interval uses the
+Satterthwaite degrees of freedom of that combination of mean squares. On
+null data this rule's false-positive rate at a nominal 5 % is 4–7 % when one
+level (P, S or E) dominates and 1–4 % (conservative) when interactions or the
+per-episode residual dominate (``tests/test_stats_null.py`` measures it for
+each preset's design).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from collections.abc import Iterable, Sequence
 
@@ -23,6 +46,14 @@ from scipy import stats as _sps
 CONFIRMED = "confirmed"
 REFUTED = "refuted"
 INCONCLUSIVE = "inconclusive"
+INSUFFICIENT = "insufficient replication"
+EXPLAINED = "explained by the architecture"  # beats its baseline, but not the frozen random encoder
+VERDICTS = (CONFIRMED, REFUTED, INCONCLUSIVE, INSUFFICIENT, EXPLAINED)
+#: Fewer units than this at the dominant level of an interval that spans 0: "insufficient replication".
+MIN_UNITS = 3
+#: The crossed factors, anchor first: pretraining seed, few-shot seed, test episode.
+FACTORS: tuple[str, ...] = ("P", "S", "E")
+FACTOR_NAMES = {"P": "pretraining seeds", "S": "few-shot seeds", "E": "test episodes"}
 
 # Columns that identify one few-shot cell in a results table; ``method`` and
 # ``accuracy`` are what varies inside a cell.
@@ -48,29 +79,6 @@ class Summary:
     ci_low: float
     ci_high: float
     level: float = 0.95
-
-
-@dataclasses.dataclass(frozen=True)
-class BootstrapResult:
-    """Paired bootstrap of the mean difference ``a − b``.
-
-    Attributes:
-      mean_diff: observed mean of ``a − b`` over the matched cells.
-      ci_low: lower percentile bound.
-      ci_high: upper percentile bound.
-      n_cells: number of matched cells.
-      n_boot: number of bootstrap resamples.
-      level: confidence level.
-      verdict: ``verdict(ci_low, ci_high)``.
-    """
-
-    mean_diff: float
-    ci_low: float
-    ci_high: float
-    n_cells: int
-    n_boot: int
-    level: float
-    verdict: str
 
 
 def _finite_1d(values: Iterable[float], name: str) -> np.ndarray:
@@ -148,150 +156,197 @@ def with_run_ids(results: pd.DataFrame) -> pd.DataFrame:
     return results.assign(seed=ps * RUN_STRIDE + results["seed"].astype(int))
 
 
-def paired_bootstrap(
-    a: Sequence[float] | np.ndarray,
-    b: Sequence[float] | np.ndarray,
-    *,
-    n_boot: int = 10_000,
-    level: float = 0.95,
-    seed: int = 0,
-    clusters: Sequence[object] | np.ndarray | None = None,
-) -> BootstrapResult:
-    """Percentile bootstrap CI of mean(a − b) over matched cells.
+# ----------------------------------------------------------------------------- crossed designs
+
+Term = tuple[int, ...]  # axes of a term (a main effect or an interaction), sorted
+
+
+def _terms(k: int) -> list[Term]:
+    """Every non-empty subset of ``k`` axes, by size then order."""
+    return [t for r in range(1, k + 1) for t in itertools.combinations(range(k), r)]
+
+
+def mean_squares(d: np.ndarray, k: int) -> dict[Term, tuple[np.ndarray, int]]:
+    """Mean squares of every term of a balanced array whose last ``k`` axes are crossed factors.
 
     Args:
-      a: values of method A, one per matched cell.
-      b: values of method B in the same cell order.
-      n_boot: bootstrap resamples.
+      d: ``[..., n1, …, nk]`` (leading axes are independent arrays, e.g. simulations).
+      k: number of factor axes.
+
+    Returns:
+      term (axes, 0-based among the k) → (mean square ``[...]``, degrees of freedom).
+    """
+    sizes = d.shape[-k:]
+    axes = tuple(range(d.ndim - k, d.ndim))
+    margin: dict[Term, np.ndarray] = {}
+    for r in range(k + 1):
+        for keep in itertools.combinations(range(k), r):
+            drop = tuple(axes[i] for i in range(k) if i not in keep)
+            margin[keep] = d.mean(axis=drop, keepdims=True) if drop else d
+    out: dict[Term, tuple[np.ndarray, int]] = {}
+    for t in _terms(k):
+        effect = sum((-1) ** (len(t) - len(u)) * margin[u] for r in range(len(t) + 1) for u in itertools.combinations(t, r))
+        dof = math.prod(sizes[i] - 1 for i in t)
+        per_cell = math.prod(sizes) // math.prod(sizes[i] for i in t)
+        ss = per_cell * np.sum(effect ** 2, axis=axes)  # effect is singleton on the axes outside t
+        out[t] = (ss / max(dof, 1), dof)
+    return out
+
+
+def crossed_variance(d: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[Term, np.ndarray]]:
+    """Grand mean, its variance, Satterthwaite df and the variance components of crossed arrays.
+
+    Args:
+      d: ``[..., n1, …, nk]``, every ``n >= 2``; the first factor is the anchor (module doc).
+      k: number of factor axes.
+
+    Returns:
+      (mean, variance of the mean, df, term → its non-negative share of that
+      variance ``max(0, σ̂²_T) / L_T``, from the expected mean squares), each ``[...]``.
+    """
+    sizes = d.shape[-k:]
+    n = math.prod(sizes)
+    ms = mean_squares(d, k)
+    total = np.zeros(d.shape[:-k])
+    coef: dict[Term, np.ndarray] = {t: np.zeros(d.shape[:-k]) for t in ms}
+    for j in range(k):
+        lower = [u for r in range(j + 1) for u in itertools.combinations(range(j), r)]
+        bracket = [(tuple(sorted((j, *u))), (-1) ** len(u)) for u in lower]
+        value = sum(c * ms[t][0] for t, c in bracket)
+        keep = np.ones(value.shape, bool) if j == 0 else value > 0
+        total = total + np.where(keep, value, 0.0)
+        for t, c in bracket:
+            coef[t] = coef[t] + np.where(keep, c, 0.0)
+    denom = sum((coef[t] * ms[t][0]) ** 2 / ms[t][1] for t in ms)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        df = np.where(denom > 0, total ** 2 / np.where(denom > 0, denom, 1.0), np.inf)
+    shares = {}
+    for t in ms:  # σ²_T = Σ_{T' ⊇ T} (−1)^{|T' \ T|} MS_T' / (N / L_T)
+        level_count = math.prod(sizes[i] for i in t)
+        sigma = sum((-1) ** (len(u) - len(t)) * ms[u][0] for u in ms if set(t) <= set(u)) / (n / level_count)
+        shares[t] = np.maximum(sigma, 0.0) / level_count
+    return d.mean(axis=tuple(range(d.ndim - k, d.ndim))), total / n, np.maximum(df, 1.0), shares
+
+
+@dataclasses.dataclass(frozen=True)
+class CrossedEstimate:
+    """The t interval of a grand mean over crossed factors, with the design behind it.
+
+    Attributes:
+      mean: the grand mean (of a paired difference: A − B).
+      se: its standard error (nan when a factor has one level).
+      df: Satterthwaite degrees of freedom.
+      ci_low, ci_high: the t interval (nan when it cannot be estimated).
+      levels: factor name → level count (factors of the design, single-level ones included).
+      dominant: the term with the largest variance share, e.g. "P", "PSE" ("" when none).
+      dominant_units: that term's level count (product over its factors).
+      verdict: ``design_verdict``.
       level: confidence level.
-      seed: seed of the resampling (same seed, same interval).
-      clusters: optional cluster id per cell (e.g. the run: pretraining seed ×
-        few-shot seed); whole clusters are resampled, so cells that share a
-        checkpoint or a subset draw are not counted as independent.
-
-    Returns:
-      A ``BootstrapResult`` with the verdict by ``verdict``.
-
-    Raises:
-      ValueError: different lengths, empty or non-finite input, n_boot < 1.
     """
-    a_arr = _finite_1d(a, "paired_bootstrap a")
-    b_arr = _finite_1d(b, "paired_bootstrap b")
-    if a_arr.shape != b_arr.shape:
-        raise ValueError(f"paired_bootstrap: a has {a_arr.size} cells, b has {b_arr.size}; they must be matched")
-    if n_boot < 1:
-        raise ValueError(f"n_boot must be >= 1, got {n_boot}")
-    if not 0.0 < level < 1.0:
-        raise ValueError(f"level must be in (0, 1), got {level}")
-    diff = a_arr - b_arr
-    n = diff.size
-    rng = np.random.default_rng(seed)
-    if clusters is not None:
-        ids = np.asarray(clusters)
-        if ids.shape[0] != n:
-            raise ValueError(f"paired_bootstrap: {ids.shape[0]} cluster ids for {n} cells")
-        _, inverse = np.unique(ids, return_inverse=True)
-        sums = np.bincount(inverse, weights=diff)
-        counts = np.bincount(inverse).astype(np.float64)
-        g = sums.size
-        means = np.empty(n_boot, dtype=np.float64)
-        chunk = max(1, min(n_boot, 2_000_000 // max(g, 1)))
-        for start in range(0, n_boot, chunk):
-            stop = min(n_boot, start + chunk)
-            idx = rng.integers(0, g, size=(stop - start, g))
-            means[start:stop] = sums[idx].sum(axis=1) / counts[idx].sum(axis=1)
-        alpha = (1.0 - level) / 2.0
-        lo, hi = (float(q) for q in np.quantile(means, [alpha, 1.0 - alpha]))
-        return BootstrapResult(float(diff.mean()), lo, hi, n, n_boot, level, verdict(lo, hi))
-    # Chunked so 10k × many cells never builds a huge index matrix at once.
-    means = np.empty(n_boot, dtype=np.float64)
-    chunk = max(1, min(n_boot, 2_000_000 // max(n, 1)))
-    for start in range(0, n_boot, chunk):
-        stop = min(n_boot, start + chunk)
-        idx = rng.integers(0, n, size=(stop - start, n))
-        means[start:stop] = diff[idx].mean(axis=1)
-    alpha = (1.0 - level) / 2.0
-    lo, hi = np.quantile(means, [alpha, 1.0 - alpha])
-    lo, hi = float(lo), float(hi)
-    return BootstrapResult(float(diff.mean()), lo, hi, n, n_boot, level, verdict(lo, hi))
+
+    mean: float
+    se: float
+    df: float
+    ci_low: float
+    ci_high: float
+    levels: dict[str, int]
+    dominant: str
+    dominant_units: int
+    verdict: str
+    level: float = 0.95
+
+    @property
+    def design(self) -> str:
+        """E.g. ``"P2 × S3 × E1080"``."""
+        return " × ".join(f"{f}{n}" for f, n in self.levels.items())
 
 
-def matched_cells(
-    results: pd.DataFrame,
-    method_a: str,
-    method_b: str,
-    keys: Sequence[str] | None = None,
-) -> pd.DataFrame:
-    """Pairs the rows of two methods on the cell keys.
+def design_verdict(ci_low: float, ci_high: float, dominant_units: int, unestimable: bool) -> str:
+    """The verdict rule (module doc): CI above / below 0, else replication decides between two words."""
+    if unestimable:
+        return INSUFFICIENT
+    v = verdict(ci_low, ci_high)
+    if v == INCONCLUSIVE and dominant_units < MIN_UNITS:
+        return INSUFFICIENT
+    return v
+
+
+def crossed_intervals(d: np.ndarray, factors: Sequence[str], *, level: float = 0.95) -> list[CrossedEstimate]:
+    """``crossed_interval`` of many arrays at once: ``d`` is ``[n_arrays, *one axis per factor]``."""
+    arr = np.asarray(d, dtype=np.float64)
+    if arr.ndim != len(factors) + 1 or arr.size == 0:
+        raise ValueError(f"crossed_interval: array of shape {arr.shape[1:]} for factors {list(factors)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("crossed_interval: non-finite values")
+    k = len(factors)
+    levels = dict(zip(factors, arr.shape[1:]))
+    means = arr.mean(axis=tuple(range(1, k + 1)))
+    if min(arr.shape[1:]) < 2:  # a factor with one level: its variance cannot be estimated
+        return [CrossedEstimate(float(m), math.nan, math.nan, math.nan, math.nan, levels, "", 0, INSUFFICIENT, level)
+                for m in means]
+    _, var, df, shares = crossed_variance(arr, k)
+    se = np.sqrt(np.maximum(var, 0.0))
+    half = _sps.t.ppf(0.5 + level / 2.0, df) * se
+    terms = list(shares)
+    stacked = np.stack([shares[t] for t in terms])
+    top = np.argmax(stacked, axis=0)
+    out = []
+    for i, m in enumerate(means):
+        t = terms[int(top[i])] if stacked[:, i].max() > 0 else None
+        name = "".join(factors[j] for j in t) if t else ""
+        units = math.prod(arr.shape[1 + j] for j in t) if t else math.prod(arr.shape[1:])
+        lo, hi = float(m - half[i]), float(m + half[i])
+        out.append(CrossedEstimate(float(m), float(se[i]), float(df[i]), lo, hi, levels, name, units,
+                                   design_verdict(lo, hi, units, False), level))
+    return out
+
+
+def crossed_interval(d: np.ndarray, factors: Sequence[str], *, level: float = 0.95) -> CrossedEstimate:
+    """The t interval and verdict of the grand mean of one balanced array over crossed factors.
 
     Args:
-      results: tidy results with a ``method`` and ``accuracy`` column.
-      method_a: method A.
-      method_b: method B.
-      keys: columns that identify a cell; default: those of ``CELL_KEYS``
-        present in ``results``.
-
-    Returns:
-      DataFrame with the key columns and ``a``, ``b`` (rows with missing
-      accuracy on either side are dropped).
-
-    Raises:
-      ValueError: a method is absent, or a cell appears twice for one method.
-    """
-    keys = list(keys) if keys is not None else [k for k in CELL_KEYS if k in results.columns]
-    for m in (method_a, method_b):
-        if not (results["method"] == m).any():
-            raise ValueError(f"method {m!r} not in results (have {sorted(results['method'].unique())})")
-    sides = []
-    for m, col in ((method_a, "a"), (method_b, "b")):
-        part = results.loc[results["method"] == m, keys + ["accuracy"]].dropna(subset=["accuracy"])
-        if part.duplicated(subset=keys).any():
-            raise ValueError(f"method {m!r} has duplicate cells on keys {keys}")
-        sides.append(part.rename(columns={"accuracy": col}))
-    # Object may be NaN/None for non-pose experiments; fill so merge matches.
-    left, right = (s.fillna({k: "" for k in keys}) for s in sides)
-    return left.merge(right, on=keys, how="inner")
-
-
-def compare_methods(
-    results: pd.DataFrame,
-    method_a: str,
-    method_b: str,
-    *,
-    keys: Sequence[str] | None = None,
-    n_boot: int = 10_000,
-    level: float = 0.95,
-    seed: int = 0,
-) -> BootstrapResult:
-    """Paired bootstrap of method A − method B over their matched cells.
-
-    Args:
-      results: tidy results (see ``matched_cells``).
-      method_a: method A.
-      method_b: method B.
-      keys: cell keys (default ``CELL_KEYS`` present).
-      n_boot: bootstrap resamples.
+      d: an array with one axis per factor, in ``factors``' order (the anchor first).
+      factors: names of the axes (``FACTORS`` letters); an axis of size 1 is a
+        factor with one level: its variance cannot be estimated, so the
+        verdict is "insufficient replication" (the mean is still reported).
       level: confidence level.
-      seed: bootstrap seed.
-
-    Returns:
-      The ``BootstrapResult``.
 
     Raises:
-      ValueError: no matched cells.
+      ValueError: shape and factors disagree, empty or non-finite input.
     """
-    cells = matched_cells(results, method_a, method_b, keys)
-    if cells.empty:
-        raise ValueError(f"no matched cells between {method_a!r} and {method_b!r}")
-    return paired_bootstrap(cells["a"].to_numpy(), cells["b"].to_numpy(), n_boot=n_boot, level=level, seed=seed)
+    return crossed_intervals(np.asarray(d)[None], factors, level=level)[0]
+
+
+def combine_strata(estimates: Sequence[CrossedEstimate], weights: Sequence[float], *, level: float = 0.95) -> CrossedEstimate:
+    """The weighted mean of independent-or-not estimates (strata of one comparison with different designs).
+
+    The strata share pretraining and few-shot seeds, so they are not assumed
+    independent: the standard error is the bound ``Σ w_g se_g`` (perfect
+    correlation) and the degrees of freedom the smallest of the strata's.
+    One stratum that cannot be estimated makes the whole "insufficient replication".
+    """
+    if not estimates or len(estimates) != len(weights):
+        raise ValueError("combine_strata: need one weight per estimate")
+    w = np.asarray(weights, dtype=np.float64) / float(np.sum(weights))
+    mean = float(np.dot(w, [e.mean for e in estimates]))
+    levels = {f: max(e.levels.get(f, 1) for e in estimates) for f in dict.fromkeys(f for e in estimates for f in e.levels)}
+    if any(e.verdict == INSUFFICIENT and not math.isfinite(e.se) for e in estimates):
+        return CrossedEstimate(mean, math.nan, math.nan, math.nan, math.nan, levels, "", 0, INSUFFICIENT, level)
+    se = float(np.dot(w, [e.se for e in estimates]))
+    df = min(e.df for e in estimates)
+    half = float(_sps.t.ppf(0.5 + level / 2.0, df)) * se if se > 0 else 0.0
+    worst = min(estimates, key=lambda e: e.dominant_units)
+    lo, hi = mean - half, mean + half
+    return CrossedEstimate(mean, se, df, lo, hi, levels, worst.dominant, worst.dominant_units,
+                           design_verdict(lo, hi, worst.dominant_units, False), level)
 
 
 def best_verdict(pairwise: Sequence[str]) -> str:
-    """Combines "A better than X" verdicts over every other X into "A is best".
+    """Combines verdicts (e.g. "A better than X" over every other X into "A is best").
 
-    Confirmed only if every comparison is confirmed; refuted if any other
-    method is confirmed better than A (a refuted comparison); inconclusive
-    otherwise.
+    Refuted if any comparison is refuted; else "insufficient replication" if
+    any is; else inconclusive if any is; else "explained by the architecture"
+    if any is; confirmed only if every comparison is confirmed.
 
     Args:
       pairwise: verdicts of A − X for every other method X.
@@ -302,10 +357,25 @@ def best_verdict(pairwise: Sequence[str]) -> str:
     if not pairwise:
         raise ValueError("best_verdict needs at least one comparison")
     for v in pairwise:
-        if v not in (CONFIRMED, REFUTED, INCONCLUSIVE):
+        if v not in VERDICTS:
             raise ValueError(f"unknown verdict {v!r}")
-    if all(v == CONFIRMED for v in pairwise):
+    for v in (REFUTED, INSUFFICIENT, INCONCLUSIVE, EXPLAINED):
+        if v in pairwise:
+            return v
+    return CONFIRMED
+
+
+def controlled_verdict(vs_baseline: str, vs_random: str) -> str:
+    """A learned-vs-baseline verdict with the frozen random encoder as control.
+
+    A gain over the baseline counts ("confirmed") only if the learned features
+    also beat the random encoder of the same architecture; if they do not, the
+    gain is "explained by the architecture". A control that cannot be
+    estimated leaves the claim "insufficient replication". Other baseline
+    verdicts stand as they are.
+    """
+    if vs_baseline != CONFIRMED:
+        return vs_baseline
+    if vs_random == CONFIRMED:
         return CONFIRMED
-    if any(v == REFUTED for v in pairwise):
-        return REFUTED
-    return INCONCLUSIVE
+    return INSUFFICIENT if vs_random == INSUFFICIENT else EXPLAINED

@@ -30,7 +30,7 @@ import pandas as pd  # noqa: E402
 from cmtouch.evaluate.stats import with_run_ids  # noqa: E402
 from cmtouch.files import atomic_write_text, save_figure  # noqa: E402
 from cmtouch.report.paper_numbers import YCB_OBJECT_COLUMNS  # noqa: E402
-from cmtouch.report.tables import display_name, order_methods  # noqa: E402
+from cmtouch.report.tables import display_name, is_variant, order_methods  # noqa: E402
 
 RADAR_SHOTS: tuple[int, ...] = (1, 10, 50, 100)
 
@@ -225,7 +225,9 @@ def write_all(
     paths: list[Path] = []
     for exp in ("within", "unseen", "cross", "pose"):
         if (results["experiment"] == exp).any() and results.loc[results["experiment"] == exp, "accuracy"].notna().any():
-            paths += accuracy_curves(results, out / f"curves_{exp}", exp)
+            # The headline rows; feature and input-rule variants are in their tables.
+            headline = [m for m in results.loc[results["experiment"] == exp, "method"].unique() if not is_variant(m)]
+            paths += accuracy_curves(results, out / f"curves_{exp}", exp, order_methods(headline))
     if (results["experiment"] == "pose").any() and results.loc[results["experiment"] == "pose", "accuracy"].notna().any():
         paths += pose_radar(results, out / "pose_radar")
     if confusions:

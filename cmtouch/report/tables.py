@@ -6,7 +6,13 @@ Tables (rows = methods, values = accuracy in %, mean ± std over seeds):
 * ``supplement_table(1|2|3)``: unseen objects (Props, YCB) and cross-dataset,
   two blocks each as in supplement Tables 1–3;
 * ``pose_table``: pose estimation, mean over objects per shot (+ mean);
-* ``pose_object_table``: 10-shot pose accuracy per object (supplement Table 4).
+* ``pose_object_table``: 10-shot pose accuracy per object (supplement Table 4);
+* ``input_rules_table``: unseen and cross-dataset, each frozen encoder under the
+  headline input rule (the target task's training statistics) and under the
+  source set's (``<method>~src``, shown "(source stats)"), beside raw and scratch.
+
+Rows are runs counted once: a method without a pretraining seed (raw, scratch)
+has one run per few-shot seed, the others one per (pretraining, few-shot) seed.
 
 The "mean" column is the mean over the shot columns that have results for
 every method of the block (the header says which when shots are missing).
@@ -105,8 +111,18 @@ class Table:
         return {r for r, v in vals.items() if abs(v - top) < 1e-9}
 
 
+SOURCE_STATS = "~src"  # the source-statistics variant of a frozen encoder (cmtouch.evaluate.run)
+
+
+def is_variant(method: str) -> bool:
+    """A feature variant (``cmc@last``) or an input-rule variant (``cmc~src``), not a headline row."""
+    return "@" in method or method.endswith(SOURCE_STATS)
+
+
 def display_name(method: str) -> str:
     """The paper's row name where it has one, else the method name as is (``cmc@last`` → ``CMC @last``)."""
+    if method.endswith(SOURCE_STATS):
+        return f"{display_name(method[: -len(SOURCE_STATS)])} (source stats)"
     if "@" in method:
         base, pooling = method.split("@", 1)
         return f"{display_name(base)} @{pooling}"
@@ -219,8 +235,8 @@ def _methods_in(results: pd.DataFrame, experiment: str, methods: Sequence[str] |
     if methods is not None:
         return tuple(methods)
     have = results.loc[results["experiment"] == experiment, "method"].unique().tolist()
-    # Feature variants (``cmc@last``) have their own table; the main tables show the headline feature.
-    return tuple(order_methods([m for m in have if "@" not in m]))
+    # Feature and input-rule variants have their own tables; the main tables show the headline rows.
+    return tuple(order_methods([m for m in have if not is_variant(m)]))
 
 
 def feature_variants_table(results: pd.DataFrame, shots: Sequence[int] = SHOTS, headline: str | None = None) -> Table:
@@ -237,6 +253,24 @@ def feature_variants_table(results: pd.DataFrame, shots: Sequence[int] = SHOTS, 
     say = f"plain names = the headline feature ({headline}, chosen on validation episodes)" if headline else "plain names = the headline feature"
     return Table("feature_variants", f"Episode features: last step, mean over steps, both ({say}); accuracy %, mean ± std over runs.",
                  rows, blocks)
+
+
+def input_rules_table(results: pd.DataFrame, shots: Sequence[int] = SHOTS) -> Table:
+    """Unseen and cross-dataset under both input rules: each frozen encoder, then its ``~src`` twin; raw, scratch.
+
+    The headline rule standardises every encoder's inputs with the target
+    task's label-free training statistics; "(source stats)" rows use the
+    pretraining set's, the rule before issue 18. Raw features need none.
+    """
+    exps = [e for e in ("unseen", "cross") if (results["experiment"] == e).any()]
+    have = results.loc[results["experiment"].isin(exps), "method"].unique().tolist()
+    base = order_methods([m for m in have if not is_variant(m) and "+" not in m])
+    rows = tuple(m for b in base for m in (b, b + SOURCE_STATS) if m in have)
+    pbs = [b for b in SUPPLEMENT_BLOCKS if b.experiment in exps and b.shot is None]
+    blocks = tuple(shot_block(results, b.title, b.experiment, b.source, b.target, rows, shots) for b in pbs)
+    return Table("input_rules", "Input statistics: the target task's training episodes (plain rows, the headline) "
+                 "vs the source set's ((source stats) rows); unseen objects and cross-dataset, accuracy %, "
+                 "mean ± std over runs.", rows, blocks)
 
 
 def main_table(results: pd.DataFrame, methods: Sequence[str] | None = None, shots: Sequence[int] = SHOTS) -> Table:
@@ -489,6 +523,8 @@ def write_all(results: pd.DataFrame, out_dir: str | os.PathLike[str], shots: Seq
         tables += [supplement_table(results, 1, shots=shots), supplement_table(results, 2, shots=shots)]
     if "cross" in have:
         tables.append(supplement_table(results, 3, shots=shots))
+    if results["method"].str.endswith(SOURCE_STATS).any():
+        tables.append(input_rules_table(results, shots))
     if "pose" in have:
         run_shots = sorted(results.loc[results["experiment"] == "pose", "shot"].unique().tolist())
         if pose_object_shot is None:
