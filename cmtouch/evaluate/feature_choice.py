@@ -7,7 +7,10 @@ scored: for each dataset, a quarter of every class's training episodes plays
 the test set, few-shot classifiers train on k-shot subsets of the rest, and
 the pooling with the best mean validation accuracy over the cross-modal
 objectives, shots, seeds and datasets wins. The choice and its evidence go to
-``<results>/feature_choice/`` and are reused by every later experiment.
+``<results>/feature_choice/`` and are reused by every later experiment. It is
+made on the first pretraining seed's checkpoints, whose test scores then enter
+the verdicts too (a mild winner's curse, said in the findings); so is
+:func:`best_objective`.
 """
 
 from __future__ import annotations

@@ -26,10 +26,11 @@ anchor misses) and ``B_3 = E[MS_E − MS_PE − MS_SE + MS_PSE]`` (the
 test-episode effects). Each ``B_j`` (j > 1) is a non-negative multiple of a
 variance component; its estimate is truncated at 0. The t interval uses the
 Satterthwaite degrees of freedom of that combination of mean squares. On
-null data this rule's false-positive rate at a nominal 5 % is 4–7 % when one
-level (P, S or E) dominates and 1–4 % (conservative) when interactions or the
-per-episode residual dominate (``tests/test_stats_null.py`` measures it for
-each preset's design).
+null data this rule's false-positive rate at a nominal 5 % is 3.9–6.2 % when
+one level (P, S or E) dominates and 1.3–3.4 % (conservative) when the
+per-episode residual dominates (``tests/test_stats_null.py`` measures it for
+each preset's design); the cluster bootstrap over run ids it replaces gave
+14–52 % (issue 18).
 """
 
 from __future__ import annotations
