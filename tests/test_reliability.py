@@ -826,3 +826,17 @@ def test_an_os_error_no_subcommand_names_is_one_line_from_the_dispatcher(monkeyp
     assert _one_line(capsys.readouterr().err) == (
         f"cmtouch fake: error: cannot write {tmp_path / 'full'}: No space left on device (the disk is full or a "
         "file-size limit is reached); free space or raise the limit, then rerun to resume")
+
+
+def test_fewshot_on_a_full_disk_names_the_file_and_what_to_do(monkeypatch, capsys):
+    import errno
+
+    from cmtouch.evaluate import cli as fewshot_cli
+
+    def full(*_args, **_kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", "/out/within.csv")
+
+    monkeypatch.setattr(fewshot_cli, "run_experiment", full)
+    assert fewshot_cli.main(["--experiment", "within", "--objective", "raw", "--out", "/out", "--data", "/data"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "/out/within.csv" in err and "disk is full" in err and "rerun" in err

@@ -112,7 +112,16 @@ def main(argv: list[str]) -> int:
             root_seed=args.root_seed, finetune=args.finetune, probes=args.probes, progress=args.progress,
             pretrain_steps=args.pretrain_steps, pretrain_seeds=args.pretrain_seeds,
             feature_variants=args.feature_variants, source_variants=args.source_variants)
-    except (ValueError, FileNotFoundError, OSError) as e:  # bad data, checkpoint, output: one line, named
+    except FileNotFoundError as e:  # a missing dataset or checkpoint: its own message names it
+        print(f"cmtouch fewshot: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a full disk or an unwritable output: the path, the cause and what to do
+        from cmtouch.files import os_error_line
+
+        print(f"cmtouch fewshot: error: {os_error_line(e, 'rerun the same command (cached features are kept)')}",
+              file=sys.stderr)
+        return 2
+    except ValueError as e:  # bad data or checkpoint: one line, named
         print(f"cmtouch fewshot: error: {e}", file=sys.stderr)
         return 2
     print(f"wrote {args.out / f'{args.experiment}.csv'} ({len(results)} rows)")
