@@ -9,15 +9,21 @@ checkpoints there). Every run keeps its step-0 checkpoint, the untrained
 encoder: the random-encoder baseline of every experiment is the step 0 of the
 same source and pretraining seed (:func:`kept_steps`). The ``all`` runs also
 keep log-spaced checkpoints (:func:`log_spaced_steps`) for the compute curve.
-:func:`pretrain_runs` runs (or resumes) them all with one recipe.
+:func:`pretrain_runs` runs (or resumes) them all with one recipe, in ``workers``
+processes of one torch thread each (:func:`train_side_by_side`; on 2 cores two
+one-thread processes finish in about half the time, two threads in one
+process do not).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -80,6 +86,8 @@ def pretrain_runs(
     set_steps: int | None = None,
     curve_points: int = 0,
     synthetic_episodes: int = 0,
+    workers: int = 1,
+    report: Callable[[str], None] = print,
 ) -> dict[Run, Path]:
     """Runs (or resumes) every run with one recipe; returns each run's final checkpoint.
 
@@ -99,6 +107,9 @@ def pretrain_runs(
         steps of the set runs (:func:`run_steps`).
       curve_points: checkpoints the ``all`` runs keep for the compute curve (0: step 0 only, as every run).
       synthetic_episodes: > 0 trains on that many synthetic paired episodes instead (no dataset read).
+      workers: > 1 trains the dataset runs in that many processes (:func:`train_side_by_side`),
+        the longest first; the checkpoints are the same as one process writes.
+      report: called with one line per finished run when ``workers`` > 1.
 
     Returns:
       Run → the path of its checkpoint at its final step.
@@ -107,22 +118,78 @@ def pretrain_runs(
     from cmtouch.train import checkpoint_path, load_train_episodes, pretrain
 
     checkpoints: dict[Run, Path] = {}
+    configs: dict[Run, PretrainConfig] = {}
+    for run in runs:
+        dataset, object_set, seed = run
+        n_steps = run_steps(dataset, object_set, recipe.steps, dataset_steps, set_steps)
+        configs[run] = dataclasses.replace(
+            recipe, out_dir=str(run_dir(root / "pretrain", recipe.objective, dataset, object_set, seed)),
+            steps=n_steps, seed=seed, keep_steps=kept_steps(object_set, n_steps, curve_points),
+            data_dir=None if synthetic_episodes else str(root / "data" / dataset),
+            classes=None if synthetic_episodes else tuple(objects.object_set(dataset, object_set)))
+    if workers > 1 and not synthetic_episodes:
+        order = sorted(runs, key=lambda r: (-configs[r].steps, r[0] != "props", r))
+        paths = train_side_by_side([configs[r] for r in order], workers, report)
+        return {run: paths[configs[run].out_dir] for run in runs}
     for dataset in dict.fromkeys(ds for ds, _, _ in runs):
         loaded = None  # the dataset's train episodes, read once for all its runs (and only if needed)
         for run in [r for r in runs if r[0] == dataset]:
-            _, object_set, seed = run
-            n_steps = run_steps(dataset, object_set, recipe.steps, dataset_steps, set_steps)
-            out = run_dir(root / "pretrain", recipe.objective, dataset, object_set, seed)
-            data_dir = None if synthetic_episodes else str(root / "data" / dataset)
-            config = dataclasses.replace(
-                recipe, out_dir=str(out), steps=n_steps, seed=seed,
-                keep_steps=kept_steps(object_set, n_steps, curve_points),
-                data_dir=data_dir, classes=None if synthetic_episodes else tuple(objects.object_set(dataset, object_set)))
-            if data_dir is None:
+            config = configs[run]
+            if config.data_dir is None:
                 from cmtouch.data.synthetic import synthetic_paired_episodes
 
-                loaded = synthetic_paired_episodes(synthetic_episodes, recipe.seq_len, seed, image_size=recipe.image_size)
-            elif loaded is None and not checkpoint_path(out, n_steps).is_file():
-                loaded = load_train_episodes(data_dir, None, config.test_per_class, config.split_seed)
+                loaded = synthetic_paired_episodes(synthetic_episodes, recipe.seq_len, run[2],
+                                                   image_size=recipe.image_size)
+            elif loaded is None and not checkpoint_path(config.out_dir, config.steps).is_file():
+                loaded = load_train_episodes(config.data_dir, None, config.test_per_class, config.split_seed)
             checkpoints[run] = pretrain(config, loaded, on_config_change="replace")
     return checkpoints
+
+
+_EPISODES: dict[str, list[dict[str, Any]]] = {}  # per worker process: one dataset's training episodes, read once
+
+
+def _train_one(config_dict: dict[str, Any]) -> tuple[str, float]:
+    """A worker's job: (resume and) finish one run; returns its final checkpoint and the seconds it took."""
+    from cmtouch.train import PretrainConfig, checkpoint_path, load_train_episodes, pretrain
+
+    config = PretrainConfig.from_dict(config_dict)
+    start = time.perf_counter()
+    if not checkpoint_path(config.out_dir, config.steps).is_file() and config.data_dir not in _EPISODES:
+        assert config.data_dir is not None
+        _EPISODES.clear()  # one dataset in memory at a time
+        _EPISODES[config.data_dir] = load_train_episodes(config.data_dir, None, config.test_per_class,
+                                                         config.split_seed)
+    final = pretrain(config, _EPISODES.get(str(config.data_dir)), progress=False, on_config_change="replace")
+    return str(final), time.perf_counter() - start
+
+
+def train_side_by_side(configs: Sequence[PretrainConfig], workers: int,
+                       report: Callable[[str], None] = print) -> dict[str, Path]:
+    """Trains (or resumes) each config in one of ``workers`` spawned processes, in the given order.
+
+    Each run is the function of its config alone, so the checkpoints equal
+    those of one process (tested). A finished run returns at once; a run
+    directory of other parameters is moved aside (``on_config_change="replace"``).
+    Order the configs longest first, grouped by dataset, so that each process
+    switches dataset rarely.
+
+    Returns:
+      ``out_dir`` → the run's final checkpoint.
+    """
+    done: dict[str, Path] = {}
+    if workers <= 1:
+        for config in configs:
+            path, seconds = _train_one(config.to_dict())
+            done[str(config.out_dir)] = Path(path)
+            report(f"{config.out_dir}: {config.steps} steps done ({seconds / 60:.1f} min)")
+        return done
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = {pool.submit(_train_one, c.to_dict()): c for c in configs}
+        for future in as_completed(futures):
+            config = futures[future]
+            path, seconds = future.result()
+            done[str(config.out_dir)] = Path(path)
+            report(f"{Path(str(config.out_dir)).name} ({config.objective}): {config.steps} steps done "
+                   f"({seconds / 60:.1f} min; {len(done)}/{len(configs)} runs)")
+    return done

@@ -16,12 +16,9 @@ longest first, each process reading a dataset's training episodes once.
 from __future__ import annotations
 
 import dataclasses
-import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from multiprocessing import get_context
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from cmtouch.train import PretrainConfig
@@ -94,22 +91,6 @@ def relative_cost(run: ScalingRun) -> float:
     return run.steps * (2.5 if run.objective == "gen" else 1.0)
 
 
-_EPISODES: dict[str, list[dict[str, Any]]] = {}  # per worker process: a dataset's training episodes, read once
-
-
-def _train_one(config_dict: dict[str, Any]) -> tuple[str, float]:
-    from cmtouch.train import PretrainConfig, checkpoint_path, load_train_episodes, pretrain
-
-    config = PretrainConfig.from_dict(config_dict)
-    start = time.perf_counter()
-    if not checkpoint_path(config.out_dir, config.steps).is_file() and config.data_dir not in _EPISODES:
-        assert config.data_dir is not None
-        _EPISODES.clear()  # one dataset in memory at a time
-        _EPISODES[config.data_dir] = load_train_episodes(config.data_dir)
-    final = pretrain(config, _EPISODES.get(str(config.data_dir)), progress=False, on_config_change="replace")
-    return str(final), time.perf_counter() - start
-
-
 def run_all(runs: Sequence[ScalingRun], recipe: PretrainConfig, root: str | Path, keep_steps: Sequence[int], *,
             workers: int = 2, report: Callable[[str], None] = print) -> dict[str, Path]:
     """Trains (or resumes) every run in ``workers`` processes, the costliest first; returns run name → final checkpoint.
@@ -119,20 +100,9 @@ def run_all(runs: Sequence[ScalingRun], recipe: PretrainConfig, root: str | Path
     scheduled before YCB runs within equal cost, so each process switches
     dataset at most once.
     """
+    from cmtouch.pretrain_plan import train_side_by_side
+
     order = sorted(runs, key=lambda r: (r.dataset != "props", -relative_cost(r), r.name))
-    configs = {r.name: run_config(r, recipe, root, keep_steps).to_dict() for r in order}
-    done: dict[str, Path] = {}
-    if workers <= 1:
-        for r in order:
-            path, seconds = _train_one(configs[r.name])
-            done[r.name] = Path(path)
-            report(f"{r.name}: {r.steps} steps done ({seconds / 60:.1f} min)")
-        return done
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = {pool.submit(_train_one, configs[r.name]): r for r in order}
-        for future in as_completed(futures):
-            r = futures[future]
-            path, seconds = future.result()
-            done[r.name] = Path(path)
-            report(f"{r.name}: {r.steps} steps done ({seconds / 60:.1f} min; {len(done)}/{len(order)} runs)")
-    return {r.name: done[r.name] for r in runs}
+    configs = [run_config(r, recipe, root, keep_steps) for r in order]
+    paths = train_side_by_side(configs, workers, report)
+    return {r.name: paths[str(r.directory(root))] for r in runs}

@@ -1,31 +1,32 @@
 description: >
   The laptop-CPU study (2 cores): all 48 props and 10 YCB objects, short pretraining with
-  vision subsampling and bf16, two pretraining seeds for the all-set checkpoints, 3 few-shot
+  vision subsampling and bf16 where native, two pretraining seeds for every checkpoint, 3 few-shot
   seeds, a compute curve. Budget from measured costs (README has the measured time).
 stages:
   - notebook: 00_environment.ipynb
     parameters: {render_size: 160, include_ycb: true, episode_steps: 200, film_every: 20}
   - name: 01_collection-props
     notebook: 01_collection.ipynb
-    parameters: {dataset: props, per_class: 30, test_per_class: 10, episode_steps: 200, workers: 2,
+    parameters: {dataset: props, per_class: 30, test_per_class: 10, episode_steps: 200, workers: 3,
                  compare_episodes: 1, informativeness_shots: "1,5,10,20", informativeness_steps: 300}
   - name: 01_collection-ycb
     notebook: 01_collection.ipynb
     # 60 test episodes (one per pose) + 120 train (two per pose) per object.
-    parameters: {dataset: ycb, per_class: 180, test_per_class: 60, episode_steps: 100, workers: 2,
+    parameters: {dataset: ycb, per_class: 180, test_per_class: 60, episode_steps: 100, workers: 3,
                  compare_objects: "0,4,8", compare_episodes: 1, informativeness_shots: "1,5,10",
                  informativeness_steps: 300}
-  # Pretraining (issue 11's recipe): the paper init, bf16 where the CPU runs it natively (AMX /
-  # AVX512-BF16; fp32 elsewhere), 8 × 50 windows with 10 vision frames. The budget goes where the
-  # claims are tested: props-all 600 steps and YCB-all 200, each with two pretraining seeds and five
-  # kept checkpoints for the compute curve (0 = the untrained encoder); Set1/Set2 runs 100 steps.
-  # One torch thread: on 2 cores anything running beside two threads made them ~20x slower.
+  # Pretraining: the paper init, bf16 where the CPU runs it natively (AMX / AVX512-BF16; fp32
+  # elsewhere), 8 × 50 windows with 10 vision frames. The budget goes where the claims are tested:
+  # props-all 600 steps and YCB-all 200 with five kept checkpoints for the compute curve (0 = the
+  # untrained encoder), Set1/Set2 runs 100 steps; every run with two pretraining seeds, so that no
+  # experiment's verdict rests on one. Two processes of one torch thread each: on 2 cores that
+  # halves the time, while two threads beside anything else ran ~20x slower.
   - notebook: 02_pretraining.ipynb
     foreach: {objective: [l3, cmdc, tcn, cmc, cpc, cpc_h, gen]}
     needs: ["01_collection-*"]
     parameters: {steps: 600, dataset_steps: {props: 600, ycb: 200}, set_steps: 100, all_seeds: [0, 1],
-                 curve_points: 5, batch_size: 8, seq_len: 50, vision_steps: 10, ckpt_every: 100,
-                 precision: auto, num_threads: 1}
+                 set_seeds: [0, 1], curve_points: 5, batch_size: 8, seq_len: 50, vision_steps: 10,
+                 ckpt_every: 100, precision: auto, num_threads: 1, workers: 2}
   # Few-shot: 300 minibatch-64 steps at lr 1e-3 stand in for the paper's 50 000 full steps at 1e-4
   # (CPU budget; docs/deviations.md). within first: it chooses the headline episode feature on
   # validation episodes (never test) and reports every feature variant; the others reuse the choice.
@@ -45,12 +46,12 @@ stages:
   - name: 03_few_shot-unseen
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*", "03_few_shot-within"]
-    parameters: {<<: *fewshot, experiment: unseen, pretrain_seeds: [0], encoder_steps: 200, feature_variants: false}
+    parameters: {<<: *fewshot, experiment: unseen, encoder_steps: 200, feature_variants: false}
   # Pose has two train episodes per pose, so its shots stop at 2.
   - name: 03_few_shot-pose
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*", "03_few_shot-within"]
-    parameters: {<<: *fewshot, experiment: pose, shots: [1, 2], pretrain_seeds: [0], encoder_steps: 100,
+    parameters: {<<: *fewshot, experiment: pose, shots: [1, 2], encoder_steps: 100,
                  feature_variants: false}
   - notebook: 04_tables.ipynb
     needs: ["03_few_shot-*"]

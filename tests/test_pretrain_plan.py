@@ -48,3 +48,20 @@ def test_pretrain_runs_writes_each_run_where_evaluation_looks(tmp_path: Path) ->
     assert [s for s, _ in list_checkpoints(got["props", "set1", 0].parent)] == [0, 2]
     again = pretrain_runs(recipe, tmp_path, runs, set_steps=2, curve_points=3, synthetic_episodes=4)
     assert again == got  # finished runs return at once
+
+
+def test_runs_side_by_side_write_what_one_process_writes(tmp_path: Path) -> None:
+    from test_scaling import TINY, tiny_dataset
+
+    for root in ("one", "two"):
+        tiny_dataset(tmp_path / root / "data" / "props", "props")
+    recipe = PretrainConfig(**{**TINY, "objective": "cmc", "steps": 3})
+    runs = plan_runs(["props"], ["all"], [0, 1])
+    lines: list[str] = []
+    one = pretrain_runs(recipe, tmp_path / "one", runs, curve_points=0)
+    two = pretrain_runs(recipe, tmp_path / "two", runs, curve_points=0, workers=2, report=lines.append)
+    assert list(two) == runs and len(lines) == 2
+    for run in runs:
+        a, b = load_checkpoint(one[run])["model"], load_checkpoint(two[run])["model"]
+        assert all(bool((a[k] == b[k]).all()) for k in a), run
+    assert pretrain_runs(recipe, tmp_path / "two", runs, curve_points=0, workers=2, report=lines.append) == two
