@@ -12,13 +12,16 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import nn
 
 from cmtouch.files import atomic_writer
 from cmtouch.paths import figures_dir
+
+if TYPE_CHECKING:
+    from cmtouch.models.touch import Normalizer
 
 FORMAT = "cmtouch.touch_encoder/1"
 #: Fields of the pretraining config a released encoder records (what it is, how it was made).
@@ -79,13 +82,18 @@ def load_pretrained(name: str = "gen", preset: str = "scaling", path: str | os.P
       preset: whose ``figures/<preset>/pretrained/`` to read.
       path: a released file instead of ``name`` / ``preset``.
     """
-    from cmtouch.models.touch import Normalizer, TouchEncoder
-
-    record = read_released(path if path is not None else released_path(name, preset))
-    normalizer = Normalizer(record["normalizer"]["mean"], record["normalizer"]["std"])
-    encoder = TouchEncoder(normalizer.dim, tuple(record["config"]["touch_hidden"]))
-    encoder.load_state_dict(record["touch"])
+    normalizer, encoder = released_parts(read_released(path if path is not None else released_path(name, preset)))
     module = nn.Sequential(normalizer, encoder).eval()
     for p in module.parameters():
         p.requires_grad_(False)
     return module
+
+
+def released_parts(record: dict[str, Any]) -> tuple[Normalizer, nn.Module]:
+    """A released record's input normaliser and touch encoder (``TouchEncoder`` on standardised inputs)."""
+    from cmtouch.models.touch import Normalizer, TouchEncoder
+
+    normalizer = Normalizer(record["normalizer"]["mean"], record["normalizer"]["std"])
+    encoder = TouchEncoder(normalizer.dim, tuple(record["config"]["touch_hidden"]))
+    encoder.load_state_dict(record["touch"])
+    return normalizer, encoder

@@ -211,3 +211,28 @@ def test_notebooks_07_and_08_run_the_study_end_to_end_on_tiny_data(tmp_path: Pat
     for f in ("scaling_pretrain_loss.png", "scaling_accuracy.png", "scaling_slopes.png", "pretrained/gen.pt",
               "pretrained/cmc.md"):
         assert (tmp_path / "fig" / f).is_file(), f
+
+
+def test_a_released_encoder_is_scored_like_any_frozen_encoder_without_pretraining(tmp_path: Path) -> None:
+    """``released-gen`` in notebook 03's methods: the committed CM-GEN encoder on a task, no checkpoint needed."""
+    import torch
+
+    import cmtouch
+    from cmtouch.evaluate.fewshot import FewShotConfig
+    from cmtouch.evaluate.run import canonical_method, released_encoder, run_experiment
+
+    assert canonical_method("released-CM-GEN") == "released-gen"
+    with pytest.raises(ValueError, match="released-<objective>"):
+        canonical_method("released-nope")
+    tiny_dataset(tmp_path / "data" / "props", "props", per_class=4)
+    config = FewShotConfig(steps=5, batch_size=4, pooling="mean", num_threads=1)
+    results, _ = run_experiment("within", ["raw", "released-gen"], data=tmp_path / "data", checkpoints=None,
+                                out=tmp_path / "results", datasets=["props"], shots=[1], seeds=2, config=config,
+                                pretrain_seeds=[0, 1])
+    released = results[results["method"] == "released-gen"]
+    assert len(released) == 2 and released["pretrain_seed"].isna().all()  # once, like raw: no preset seed in it
+    assert released["accuracy"].between(0, 1).all()
+    enc = released_encoder("released-gen")
+    x = torch.randn(2, 5, 63)
+    assert torch.equal(enc.frozen(enc.source_stats)(x), cmtouch.load_pretrained("gen")(x))
+    assert enc.touch_steps == 1600 * 8 * 50

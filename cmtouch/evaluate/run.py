@@ -72,24 +72,46 @@ if TYPE_CHECKING:
 
 BASELINES: tuple[str, ...] = ("raw", "scratch", "random")
 BASELINES_WITHOUT_PRETRAINING = ("raw", "scratch")  # their results do not depend on a pretraining seed
+RELEASED = "released-"  # prefix of a released encoder (``released-gen``: cmtouch.load_pretrained("gen"))
 RANDOM = "random-frozen"  # the random encoder's result name
 SOURCE_STATS = "~src"  # suffix of a frozen encoder under the source set's input statistics (module doc)
 
 
 def canonical_method(name: str) -> str:
-    """A baseline name as is, else the objective's canonical name.
+    """A baseline name as is, ``released-<objective>`` canonicalised, else the objective's canonical name.
 
     Raises:
-      ValueError: neither a baseline nor an objective (lists the valid names).
+      ValueError: neither a baseline, a released encoder nor an objective (lists the valid names).
     """
     if name in BASELINES:
         return name
     from cmtouch.objectives.registry import UnknownObjectiveError, canonical_name
 
+    released = name.startswith(RELEASED)
     try:
-        return canonical_name(name)
+        objective = canonical_name(name.removeprefix(RELEASED))
     except UnknownObjectiveError as e:
-        raise ValueError(f"{e}; baselines: {', '.join(BASELINES)}; or 'all'") from None
+        raise ValueError(f"{e}; baselines: {', '.join(BASELINES)}; released encoders: {RELEASED}<objective>; "
+                         "or 'all'") from None
+    return RELEASED + objective if released else objective
+
+
+def without_pretraining(method: str) -> bool:
+    """Whether a result row is independent of the preset's pretraining seed (raw, scratch, a released encoder)."""
+    family = _family(method)
+    return family in BASELINES_WITHOUT_PRETRAINING or family.startswith(RELEASED)
+
+
+def released_encoder(method: str) -> SourceEncoder:
+    """The released encoder of ``released-<objective>`` (``cmtouch.pretrained``), with its own input statistics."""
+    from cmtouch.pretrained import read_released, released_parts, released_path
+
+    path = released_path(method.removeprefix(RELEASED))
+    record = read_released(path)
+    stats, encoder = released_parts(record)
+    cfg = record["config"]
+    touch_steps = int(record["step"]) * int(cfg["batch_size"]) * int(cfg["seq_len"])
+    return SourceEncoder(encoder.eval(), stats, touch_steps, str(path))
 
 
 def find_checkpoint(root: str | Path, objective: str, dataset: str, subset: str, step: int | None = None,
@@ -287,7 +309,10 @@ def build_methods(
     headline = inputs.poolings[0]
     methods: dict[str, ex.Method] = {}
     for name in names:
-        if name == "raw":  # no normaliser: mean and max commute with per-channel affine maps
+        if name.startswith(RELEASED):  # pretrained elsewhere: its own budget, this task's input rule
+            methods.update(_frozen_methods(name, released_encoder(name), pool, inputs, cache_dir, device,
+                                           probes=False, finetune=False))
+        elif name == "raw":  # no normaliser: mean and max commute with per-channel affine maps
             methods["raw"] = ex.FrozenFeatures(raw_features(pool.inputs, "mean+max"))
             if len(inputs.poolings) > 1:
                 methods["raw@last"] = ex.FrozenFeatures(raw_features(pool.inputs, "last"))
@@ -391,7 +416,7 @@ def run_experiment(
     cache = Path(cache) if cache is not None else out / "features"
     datasets = list(datasets or ex.DATASETS)
     names = list(methods)
-    objectives = tuple(n for n in names if n not in BASELINES)
+    objectives = tuple(n for n in names if n not in BASELINES and not n.startswith(RELEASED))
     pool_of = _PoolReader(Path(data))
     if config.pooling == "auto":
         headline = (_choose_headline(pool_of, datasets, objectives, checkpoints, pretrain_steps, cache, shots, seeds,
@@ -548,15 +573,14 @@ def _over_seeds(run_one: RunOne, names: Sequence[str], pretrain_seeds: Sequence[
 
     frames = []
     for i, seed in enumerate(pretrain_seeds):
-        use = list(names) if i == 0 else [n for n in names if n not in BASELINES_WITHOUT_PRETRAINING]
+        use = list(names) if i == 0 else [n for n in names if not without_pretraining(n)]
         if not use:
             continue
         episodes: list[dict] = []
         df = run_one(seed, use, episodes)
-        fixed = df["method"].map(_family).isin(BASELINES_WITHOUT_PRETRAINING)
+        fixed = df["method"].map(without_pretraining)
         frames.append(df.assign(pretrain_seed=np.where(fixed, np.nan, float(seed))))
-        records += [dict(r, pretrain_seed=None if _family(r["method"]) in BASELINES_WITHOUT_PRETRAINING else seed)
-                    for r in episodes]
+        records += [dict(r, pretrain_seed=None if without_pretraining(r["method"]) else seed) for r in episodes]
     return pd.concat(frames, ignore_index=True)
 
 
