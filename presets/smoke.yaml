@@ -41,7 +41,7 @@ stages:
     parameters: {<<: *fewshot, experiment: pose, feature_variants: false}
   - notebook: 04_tables.ipynb
     needs: ["03_few_shot-*"]
-    parameters: {shots: [1, 2], pose_object_shot: 1, n_boot: 200}
+    parameters: {shots: [1, 2], pose_object_shot: 1}
   - notebook: 05_radar_plots.ipynb
     needs: ["03_few_shot-*"]
     parameters: {confusion_shot: 1}

@@ -18,6 +18,7 @@ import tracemalloc
 from pathlib import Path
 
 import pytest
+from fake_collection import write_collection
 
 from cmtouch import files, pipeline
 from cmtouch.data import dataset as ds
@@ -33,23 +34,9 @@ KEYS = (schema.JOINTS_POS, schema.SPATIAL_TOUCH)
 # A synthetic collection directory: shards + manifest, as the collector writes them.
 
 
-def make_collection(out: Path, *, dataset: str = "props", classes=(0, 1), per_class: int = 4, test_per_class: int = 1,
-                    shard_size: int = 2, complete: bool = True, test_names: bool = True) -> Manifest:
-    out.mkdir(parents=True, exist_ok=True)
-    shards = {}
-    for c in classes:
-        for start, end in layout.shard_ranges(per_class, shard_size, test_per_class if test_names else 0):
-            name = layout.shard_name(dataset, c, start, end, test=test_names and end <= test_per_class)
-            eps = [schema.random_episode(seed=layout.index_of(dataset, c, k), length=4, object_id=c,
-                                         episode_index=layout.index_of(dataset, c, k)) for k in range(start, end)]
-            sha = tfr.write_episodes(out / name, eps)
-            shards[name] = ShardRecord(name=name, class_id=c, start=start, end=end, sha256=sha,
-                                       bytes=(out / name).stat().st_size, poses={-1: end - start})
-    m = Manifest(identity={"dataset": dataset, "test_per_class": test_per_class, "policy": "random", "seed": 0},
-                 env={}, versions=package_versions(), config={}, requested={c: per_class for c in classes},
-                 shards=shards, complete=complete)
-    m.write(out)
-    return m
+def make_collection(out: Path, **kw) -> Manifest:
+    """Two props classes of four 4-step episodes (one held out), two episodes a shard, unless ``kw`` says otherwise."""
+    return write_collection(out, **{"shard_size": 2, **kw})
 
 
 def ids(files_: ds.DatasetFiles, split: str) -> list[int]:

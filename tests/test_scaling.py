@@ -5,11 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from fake_collection import write_collection
 
 from cmtouch import pretrain_scaling as ps
-from cmtouch.data import layout, schema
-from cmtouch.data import tfrecord as tfr
-from cmtouch.data.manifest import Manifest, ShardRecord, package_versions
 from cmtouch.train import PretrainConfig, list_checkpoints, load_checkpoint
 
 TINY = dict(batch_size=2, seq_len=8, vision_steps=3, ckpt_every=0, latent_dim=16, vision_channels=(4,),
@@ -18,21 +16,8 @@ TINY = dict(batch_size=2, seq_len=8, vision_steps=3, ckpt_every=0, latent_dim=16
 
 def tiny_dataset(out: Path, dataset: str, classes=(0, 1, 2), per_class: int = 3, test_per_class: int = 1,
                  length: int = 10) -> Path:
-    """A collection directory as the collector writes it (shards + manifest), of random episodes."""
-    out.mkdir(parents=True, exist_ok=True)
-    shards = {}
-    for c in classes:
-        for start, end in layout.shard_ranges(per_class, per_class, test_per_class):
-            name = layout.shard_name(dataset, c, start, end, test=end <= test_per_class)
-            eps = [schema.random_episode(seed=layout.index_of(dataset, c, k), length=length, object_id=c,
-                                         orientation_id=k % 60 if dataset == "ycb" else None,
-                                         episode_index=layout.index_of(dataset, c, k)) for k in range(start, end)]
-            sha = tfr.write_episodes(out / name, eps)
-            shards[name] = ShardRecord(name=name, class_id=c, start=start, end=end, sha256=sha,
-                                       bytes=(out / name).stat().st_size, poses={-1: end - start})
-    Manifest(identity={"dataset": dataset, "test_per_class": test_per_class, "policy": "random", "seed": 0}, env={},
-             versions=package_versions(), config={}, requested={c: per_class for c in classes}, shards=shards,
-             complete=True).write(out)
+    """Three classes of three 10-step random episodes, one held out (``fake_collection``)."""
+    write_collection(out, dataset, classes, per_class, test_per_class, length=length)
     return out
 
 

@@ -25,6 +25,7 @@ import pandas as pd
 from scipy import stats as sps
 
 from cmtouch.evaluate import experiments as ex
+from cmtouch.evaluate import stats
 from cmtouch.evaluate.fewshot import FewShotConfig
 from cmtouch.pretrain_scaling import ScalingRun, kept_steps
 
@@ -178,13 +179,8 @@ class Interval:
 
 def t_interval(values: Sequence[float], level: float = 0.95) -> Interval:
     """Mean and t interval (n − 1 df); one value gives an unbounded interval (no spread to estimate)."""
-    v = np.asarray(values, dtype=float)
-    if v.size == 0 or not np.all(np.isfinite(v)):
-        raise ValueError(f"t_interval: need finite values, got {v.tolist()}")
-    if v.size == 1:
-        return Interval(float(v[0]), -math.inf, math.inf, 1)
-    half = float(sps.t.ppf(0.5 + level / 2, v.size - 1)) * float(v.std(ddof=1)) / math.sqrt(v.size)
-    return Interval(float(v.mean()), float(v.mean()) - half, float(v.mean()) + half, int(v.size))
+    s = stats.t_interval(values, level, unbounded_single=True)
+    return Interval(s.mean, s.ci_low, s.ci_high, s.n)
 
 
 def welch_interval(a: Sequence[float], b: Sequence[float], level: float = 0.95) -> Interval:

@@ -93,16 +93,18 @@ def _finite_1d(values: Iterable[float], name: str) -> np.ndarray:
     return arr
 
 
-def t_interval(values: Iterable[float], level: float = 0.95) -> Summary:
+def t_interval(values: Iterable[float], level: float = 0.95, *, unbounded_single: bool = False) -> Summary:
     """Mean, std and two-sided t confidence interval of a sample.
 
     Args:
       values: finite 1-d sample (e.g. accuracies over seeds).
       level: confidence level in (0, 1).
+      unbounded_single: with one value, return (−inf, inf) instead of the
+        collapsed interval (for a verdict that must not read one value as certain).
 
     Returns:
       A ``Summary``. With one value the interval collapses to the mean (there is
-      no spread to estimate); callers that report it should show n.
+      no spread to estimate; or is unbounded, see above); callers that report it should show n.
 
     Raises:
       ValueError: empty or non-finite sample, or level outside (0, 1).
@@ -113,7 +115,8 @@ def t_interval(values: Iterable[float], level: float = 0.95) -> Summary:
     n = arr.size
     mean = float(arr.mean())
     if n == 1:
-        return Summary(mean, 0.0, 1, mean, mean, level)
+        return Summary(mean, 0.0, 1, -math.inf if unbounded_single else mean, math.inf if unbounded_single else mean,
+                       level)
     std = float(arr.std(ddof=1))
     half = float(_sps.t.ppf(0.5 + level / 2.0, df=n - 1)) * std / math.sqrt(n)
     return Summary(mean, std, n, mean - half, mean + half, level)
