@@ -41,6 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episode-steps", type=int, default=200, help="steps per episode (default 200)")
     p.add_argument("--no-render", action="store_true",
                    help="no camera frames (a 1×1 placeholder camera is stored; touch-only data)")
+    p.add_argument("--render-samples", type=int, default=4,
+                   help="offscreen multisamples of the camera (default 4; 0 renders ~2.5x faster, edge pixels change)")
     p.add_argument("--shard-size", type=int, default=cfg.DEFAULT_SHARD_SIZE,
                    help=f"episodes per shard (default {cfg.DEFAULT_SHARD_SIZE})")
     p.add_argument("--test-per-class", type=int,
@@ -67,6 +69,7 @@ def config_from_args(args: argparse.Namespace) -> CollectConfig:
         policy=args.policy,
         episode_steps=args.episode_steps,
         render=not args.no_render,
+        render_samples=args.render_samples,
         workers=args.workers,
         executor=args.executor,
         shard_size=args.shard_size,

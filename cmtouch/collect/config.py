@@ -103,6 +103,8 @@ class CollectConfig:
       render: record camera frames. Without, each episode stores a 1×1
         black placeholder camera (the schema requires the key; touch-only
         readers skip it, full-frame readers reject it loudly).
+      render_samples: offscreen multisamples of the camera
+        (:class:`~cmtouch.sim.env.EnvConfig`); part of the data's identity.
       workers: parallel episode workers (None: ``os.cpu_count()``); 1 runs
         in this process.
       executor: ``"local"`` (processes on this machine) or ``"ray"`` (a Ray
@@ -124,6 +126,7 @@ class CollectConfig:
     policy: str | None = None
     episode_steps: int = 200
     render: bool = True
+    render_samples: int = 4
     workers: int | None = None
     executor: str = "local"
     shard_size: int = DEFAULT_SHARD_SIZE
@@ -208,6 +211,7 @@ class CollectConfig:
             "policy_fingerprint": policy_fingerprint,
             "episode_steps": self.episode_steps,
             "render": self.render,
+            "render_samples": self.render_samples,
             "shard_size": self.shard_size,
             "test_per_class": self.test_per_class,
             "max_attempts": self.max_attempts,

@@ -130,7 +130,7 @@ def make_env_config(config: CollectConfig):
     from cmtouch.sim.env import EnvConfig
 
     return EnvConfig(dataset=config.dataset, episode_steps=config.episode_steps, render=config.render,
-                     on_instability="raise")
+                     render_samples=config.render_samples, on_instability="raise")
 
 
 def env_config_json(config: CollectConfig) -> dict[str, Any]:

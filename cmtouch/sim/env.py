@@ -67,6 +67,10 @@ class EnvConfig:
       episode_steps: control steps per episode (paper: 200).
       render: whether observations include the camera image.
       image_size: camera image side in pixels (paper: 64).
+      render_samples: multisamples of the offscreen buffer (MuJoCo's
+        ``visual.quality.offsamples``; the model's default is 4). 0 renders
+        2.5× faster on llvmpipe and changes only edge pixels
+        (docs/render_setting.md); physics and touch do not depend on it.
       max_velocity: bound of each action component (rad/s).
       position_jitter: half-width (m) of the uniform x/y jitter of the object.
         Default 2 mm; the MPO agent trained under 8 mm (``train_policy``).
@@ -87,6 +91,7 @@ class EnvConfig:
     episode_steps: int = 200
     render: bool = True
     image_size: int = IMAGE_SIZE
+    render_samples: int = 4
     max_velocity: float = 2.0
     position_jitter: float = 0.002
     height_jitter: float = 0.001
@@ -102,6 +107,8 @@ class EnvConfig:
             raise ValueError(f"episode_steps must be ≥ 1, got {self.episode_steps}")
         if self.max_velocity <= 0:
             raise ValueError(f"max_velocity must be > 0, got {self.max_velocity}")
+        if self.render_samples < 0:
+            raise ValueError(f"render_samples must be >= 0, got {self.render_samples}")
 
 
 class HandPhysics(dm_mujoco.Physics):
@@ -122,12 +129,14 @@ class HandPhysics(dm_mujoco.Physics):
 
     Args:
       scene: the compiled :class:`~cmtouch.sim.scene.Scene`.
+      render_samples: offscreen multisamples of its renderers (None: the model's own, 4).
     """
 
     legacy_step = False
 
-    def __init__(self, scene: Scene):
+    def __init__(self, scene: Scene, render_samples: int | None = None):
         self.scene = scene
+        self.render_samples = render_samples
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self.stable = True
         super().__init__(wrapper.MjData(wrapper.MjModel(scene.model)))
@@ -247,6 +256,8 @@ class HandPhysics(dm_mujoco.Physics):
         width = width or height
         key = (height, width)
         if key not in self._renderers:
+            if self.render_samples is not None:  # read when the renderer's context is made
+                self.model.ptr.vis.quality.offsamples = self.render_samples
             self._renderers[key] = mujoco.Renderer(self.model.ptr, height, width)
         renderer = self._renderers[key]
         renderer.update_scene(self.data.ptr, camera=camera)
@@ -516,7 +527,7 @@ class TouchEnv(dm_env.Environment):
         if key not in self._environments:
             # The task ends episodes (get_termination), so no time limit here; plain mj_step (legacy_step=False).
             self._environments[key] = control.Environment(
-                HandPhysics(build_scene(key)), self.task, n_sub_steps=SUBSTEPS, legacy_step=False)
+                HandPhysics(build_scene(key), self.config.render_samples), self.task, n_sub_steps=SUBSTEPS, legacy_step=False)
         return self._environments[key]
 
 
