@@ -184,6 +184,32 @@ def test_instability_is_raised_or_flagged():
     assert ts.last() and bool(ts.observation["unstable"])
 
 
+def test_the_render_setting_changes_edge_pixels_only_never_the_physics():
+    def rollout(samples):
+        env = TouchEnv(EnvConfig(objects=(13,), episode_steps=12, render_samples=samples), seed=0)
+        return run_episode(env, random_velocity_policy(np.random.default_rng(3), 1.5), seed=42)
+
+    default, none = rollout(4), rollout(0)
+    for a, b in zip(default, none, strict=True):
+        for key in a.observation:
+            if key != "camera":
+                np.testing.assert_array_equal(a.observation[key], b.observation[key])
+    fa = np.stack([s.observation["camera"] for s in default]).astype(int)
+    fb = np.stack([s.observation["camera"] for s in none]).astype(int)
+    changed = (fa != fb).any(axis=-1).mean()
+    assert 0 < changed < 0.5 and np.abs(fa - fb).mean() < 8  # antialiased edges, not another picture
+    # 4 is MuJoCo's own default: the configured default renders exactly what the model alone renders.
+    from cmtouch.sim.env import HandPhysics
+    from cmtouch.sim.scene import build_scene
+
+    plain, four = HandPhysics(build_scene("prop:13")), HandPhysics(build_scene("prop:13"), 4)
+    plain.forward()
+    four.forward()
+    np.testing.assert_array_equal(plain.render(), four.render())
+    with pytest.raises(ValueError, match="render_samples"):
+        EnvConfig(render_samples=-1)
+
+
 def test_bad_actions_and_config_are_clear_errors():
     env = TouchEnv(EnvConfig(objects=(0,), render=False), seed=0)
     env.reset()
