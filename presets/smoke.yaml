@@ -19,14 +19,16 @@ stages:
   - notebook: 02_pretraining.ipynb
     foreach: {objective: [l3, cmdc, tcn, cmc, cpc, cpc_h, gen]}
     needs: ["01_collection-*"]
-    parameters: {steps: 3, set_steps: 2, all_seeds: [0, 1], curve_points: 3, batch_size: 2, seq_len: 16,
-                 vision_steps: 4, ckpt_every: 0, device: cpu}
+    parameters: {steps: 3, set_steps: 2, all_seeds: [0, 1], set_seeds: [0, 1], curve_points: 3, batch_size: 2,
+                 seq_len: 16, vision_steps: 4, ckpt_every: 0, device: cpu, num_threads: 1}
   # within first: it chooses the headline episode feature on validation episodes; the others reuse it.
+  # One torch thread everywhere: tiny tensors gain nothing from two, and two threads beside other
+  # busy processes ran 15-27x slower on 2 cores (CI shares its machine).
   - name: 03_few_shot-within
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*"]
     parameters: &fewshot {experiment: within, shots: [1, 2], seeds: 1, pretrain_seeds: [0, 1], steps: 20,
-                          encoder_steps: 3, probes: true, finetune: false, feature_variants: true}
+                          encoder_steps: 3, probes: true, finetune: false, feature_variants: true, num_threads: 1}
   - name: 03_few_shot-cross
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*", "03_few_shot-within"]
@@ -34,7 +36,7 @@ stages:
   - name: 03_few_shot-unseen
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*", "03_few_shot-within"]
-    parameters: {<<: *fewshot, experiment: unseen, pretrain_seeds: [0], feature_variants: false}
+    parameters: {<<: *fewshot, experiment: unseen, feature_variants: false}
   - name: 03_few_shot-pose
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*", "03_few_shot-within"]
@@ -47,4 +49,4 @@ stages:
     parameters: {confusion_shot: 1}
   - notebook: 06_compute_curve.ipynb
     needs: ["02_pretraining-*", "03_few_shot-within"]
-    parameters: {shots: [1, 2], seeds: 1, pretrain_seeds: [0, 1], steps: 20}
+    parameters: {shots: [1, 2], seeds: 1, pretrain_seeds: [0, 1], steps: 20, num_threads: 1}
