@@ -174,7 +174,7 @@ def test_growing_the_count_adds_episodes(tmp_path):
 def test_other_config_is_refused_and_nothing_changes(reference):
     before = _shas(reference), Path(reference, "manifest.json").read_text()
     for change, field in (({"seed": 1}, "seed"), ({"policy": "random"}, "policy"), ({"episode_steps": 9}, "episode_steps"),
-                          ({"render_samples": 0}, "render_samples")):
+                          ({"render_samples": 4}, "render_samples")):
         with pytest.raises(ConfigMismatchError, match=field):
             collect(CollectConfig(**{**TINY, **change}, workers=1), reference, progress=False)
     assert (_shas(reference), Path(reference, "manifest.json").read_text()) == before

@@ -41,8 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episode-steps", type=int, default=200, help="steps per episode (default 200)")
     p.add_argument("--no-render", action="store_true",
                    help="no camera frames (a 1×1 placeholder camera is stored; touch-only data)")
-    p.add_argument("--render-samples", type=int, default=4,
-                   help="offscreen multisamples of the camera (default 4; 0 renders ~2.5x faster, edge pixels change)")
+    p.add_argument("--render-samples", type=int, default=CollectConfig.render_samples,
+                   help=f"offscreen multisamples of the camera (default {CollectConfig.render_samples}; "
+                        "docs/render_setting.md)")
     p.add_argument("--shard-size", type=int, default=cfg.DEFAULT_SHARD_SIZE,
                    help=f"episodes per shard (default {cfg.DEFAULT_SHARD_SIZE})")
     p.add_argument("--test-per-class", type=int,

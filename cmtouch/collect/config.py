@@ -105,6 +105,8 @@ class CollectConfig:
         readers skip it, full-frame readers reject it loudly).
       render_samples: offscreen multisamples of the camera
         (:class:`~cmtouch.sim.env.EnvConfig`); part of the data's identity.
+        0 (none): 2.1× faster collection, edge pixels only, features within
+        noise of 4× (measured, docs/render_setting.md).
       workers: parallel episode workers (None: ``os.cpu_count()``); 1 runs
         in this process.
       executor: ``"local"`` (processes on this machine) or ``"ray"`` (a Ray
@@ -126,7 +128,7 @@ class CollectConfig:
     policy: str | None = None
     episode_steps: int = 200
     render: bool = True
-    render_samples: int = 4
+    render_samples: int = 0
     workers: int | None = None
     executor: str = "local"
     shard_size: int = DEFAULT_SHARD_SIZE
