@@ -95,7 +95,11 @@ lab-check: install
 record: install
 	$(PY) -m cmtouch.report.notebook_record --preset "$$PRESET"
 
+# docs/performance.md (+ .csv): each stage's rate against a limit measured in the same run
+# (QUICK=1: the short version, < 3 min on 2 busy cores; RUNS=DIR: whose stage records to show).
 bench: install
+	$(PY) benchmarks/performance.py $$(case "$$QUICK" in (1|yes|true) echo --quick;; esac) \
+	  $${RUNS:+--runs "$$RUNS"}
 	$(PY) benchmarks/sim_throughput.py
 	$(PY) benchmarks/collect_throughput.py --quick
 	$(PY) benchmarks/train_throughput.py --quick
