@@ -741,11 +741,11 @@ def page_markdown(r: Results) -> str:
                      f"{row.limit_what} | {row.ratio:.0%} | {row.extra} | {row.note} |")
     lines += ["", "## Limits measured in this run", "", "| limit | rate |", "| --- | --- |"]
     lines += [f"| {name} | {_fmt(v)} {unit} |" for name, v, unit in r.limits]
-    lines += ["", f"## Stage times of the preset (`{r.runs}`)", ""]
     try:
         shown = r.runs.resolve().relative_to(ROOT)
     except ValueError:
         shown = r.runs
+    lines += ["", f"## Stage times of the preset (`{shown}`)", ""]
     if r.stages is None:
         lines.append(f"No stage records under `{shown}/.stages/` on this machine: the preset has not finished a "
                      f"stage here. Run `python benchmarks/performance.py --runs DIR` on a runs directory that has them.")
