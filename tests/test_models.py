@@ -166,3 +166,27 @@ def test_configure_cpu_pins_threads_and_flushes_denormals():
             assert float(torch.tensor([1e-39]) * 1.0) == 0.0
     finally:
         torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 4, 7])
+def test_conv_chunks_match_one_call(chunk: int) -> None:
+    """Encoding or decoding a few frames per conv call gives one call's outputs and gradients (to 1e-6)."""
+    torch.manual_seed(0)
+    enc = VisionEncoder(16, (4, 8, 8))
+    dec = Decoder(16, (8, 4, 4))
+    frames = torch.randint(0, 256, (7, 64, 64, 3), dtype=torch.uint8)
+    z = torch.randn(7, 16)
+
+    def run(module: torch.nn.Module, inp: torch.Tensor, c: int) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        module.conv_chunk = c
+        module.zero_grad()
+        out = module(inp)
+        out.square().mean().backward()
+        return out.detach(), [p.grad.clone() for p in module.parameters()]
+
+    for module, inp in ((enc, frames), (dec, z)):
+        out1, grads1 = run(module, inp, 0)
+        out2, grads2 = run(module, inp, chunk)
+        torch.testing.assert_close(out2, out1, rtol=1e-6, atol=1e-6)
+        for a, b in zip(grads2, grads1):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)

@@ -288,3 +288,73 @@ def test_objective_learns_and_trains_the_right_encoders(name: str, paired_data: 
         opt.step()
     after = held_out()
     assert after < 0.9 * before, f"{name}: held-out loss {before:.4f} → {after:.4f}"
+
+
+# ---------------------------------------------------------------- device paths (no host reads), checked on the CPU
+
+
+@pytest.mark.parametrize("name", ["cpc", "cpc_h"])
+def test_cpc_device_path_equals_host_path(name: str) -> None:
+    """The all-on-device CPC (batched scores, counts as tensors) gives the host-planned loss and gradients."""
+    from cmtouch.objectives.cpc import _device_planned_loss, cpc_loss
+
+    obj = get_objective(name, latent_dim=D).double()
+    for B, T, K, seed in [(2, 25, 5, 1), (3, 12, 12, 2), (2, 4, 2, 3)]:  # the last leaves most offsets without pairs
+        v, x, steps = _random_batch(B=B, T=T, K=K, seed=seed)
+        v.requires_grad_(True)
+        host = cpc_loss(obj.predictors, obj.offsets, v, x, steps)
+        (g_host,) = torch.autograd.grad(host, v)
+        dev = _device_planned_loss(obj.predictors, obj.offsets, v, x, steps)
+        (g_dev,) = torch.autograd.grad(dev, v)
+        assert float(dev) == pytest.approx(float(host), rel=1e-12)
+        torch.testing.assert_close(g_dev, g_host, rtol=1e-10, atol=1e-12)
+
+
+def test_cmdc_device_sampler_follows_the_rules() -> None:
+    """The device sampler: balanced classes, one sequence per pair, distances in the labelled interval."""
+    from cmtouch.objectives.cmdc import _sample_on_device
+
+    B, T, K = 3, 40, 10
+    _, _, steps = _random_batch(B=B, T=T, K=K, seed=4)
+    for seed in range(5):
+        pairs = _sample_on_device(steps, T, torch.Generator().manual_seed(seed))
+        counts = torch.bincount(pairs.label, minlength=5)
+        assert counts.sum() == B * K and int(counts.max() - counts.min()) <= 1
+        assert torch.equal(pairs.x_seq, pairs.v_index // K)
+        j = steps.reshape(-1)[pairs.v_index]
+        assert torch.equal(distance_class((pairs.x_step - j).abs()), pairs.label)
+    short = torch.tensor([[0, 2, 4]])
+    sp = _sample_on_device(short, 5, torch.Generator().manual_seed(0))
+    assert 4 not in sp.label.tolist() and torch.equal(distance_class((sp.x_step - short[0][sp.v_index]).abs()), sp.label)
+    # anchors and steps are drawn over all that fit: over many draws each feasible (anchor, step) shows up
+    seen = set()
+    for seed in range(200):
+        p = _sample_on_device(short, 5, torch.Generator().manual_seed(seed))
+        seen |= {(int(a), int(s)) for a, s in zip(p.v_index, p.x_step)}
+    assert {(0, 0), (1, 2), (2, 4), (0, 4), (2, 0), (1, 1), (1, 3)} <= seen
+
+
+def test_config_problems_live_beside_their_objective() -> None:
+    from types import SimpleNamespace
+
+    from cmtouch.objectives import config_problems
+
+    ok = SimpleNamespace(k=10, image_size=64, decoder_channels=(256, 128, 64, 32, 16))
+    assert all(config_problems(name, ok) == [] for name in ("l3", "cmdc", "tcn", "cmc", "cpc", "cpc_h", "gen"))
+    assert config_problems("TCN", SimpleNamespace(k=1, image_size=64, decoder_channels=())) == [
+        "tcn needs vision_steps >= 2 (negatives come from the sampled steps)"]
+    assert config_problems("cmc", SimpleNamespace(k=1, image_size=64, decoder_channels=())) == []
+    assert config_problems("CM-GEN", SimpleNamespace(k=10, image_size=32, decoder_channels=(4, 4))) == [
+        "the gen decoder makes 8-pixel frames, image_size is 32"]
+
+
+def test_registry_tables_derive_from_one_entry_each() -> None:
+    from cmtouch.objectives.registry import OBJECTIVES, PAPER_NAMES, SPECS
+
+    assert OBJECTIVES == tuple(s.name for s in SPECS) == ("l3", "cmdc", "tcn", "cmc", "cpc", "cpc_h", "gen")
+    assert PAPER_NAMES == {"l3": "L3-net", "cmdc": "CMDC", "tcn": "TCN", "cmc": "CMC",
+                           "cpc": "CM-CPC", "cpc_h": "CM-CPC-H", "gen": "CM-GEN"}
+    for s in SPECS:
+        built = get_objective(s.name, latent_dim=8, head_hidden=4, decoder_channels=(4,))
+        assert isinstance(built, s.cls) and built.name == s.name
+        assert canonical_name(s.paper_name) == s.name

@@ -15,6 +15,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from cmtouch.models.init import paper_init_
+from cmtouch.models.vision import run_in_chunks
 
 PAPER_CHANNELS: tuple[int, ...] = (256, 128, 64, 32, 16)
 _LEAK = 0.2  # leaky ReLU slope: TF's tf.nn.leaky_relu default (the paper gives none)
@@ -46,6 +47,7 @@ class Decoder(nn.Module):
         self.seed_channels = chans[0]
         self.image_size = self.seed_size * 2 ** len(chans)
         self.channels_last = bool(channels_last)
+        self.conv_chunk = 0  # latents per conv-stack call (0: all in one call); results match one call to float noise
         self.fc = nn.Linear(int(latent_dim), self.seed_channels * self.seed_size**2)
         ins = [chans[0], *chans[:-1]]
         self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, padding=1) for a, b in zip(ins, chans))
@@ -53,6 +55,13 @@ class Decoder(nn.Module):
         paper_init_(self)
         if self.channels_last:
             self.to(memory_format=torch.channels_last)
+
+    def _upsample(self, h: torch.Tensor) -> torch.Tensor:
+        """The conv stack: seed maps [N, C, s, s] → images [N, 3, S, S]."""
+        for conv in self.convs:
+            h = F.interpolate(conv(h), scale_factor=2, mode="bilinear", align_corners=False)
+            h = F.leaky_relu(h, _LEAK, inplace=True)  # interpolate's backward does not need its output
+        return self.out(h)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Decodes latents.
@@ -68,8 +77,5 @@ class Decoder(nn.Module):
         h = self.fc(x.reshape(-1, x.shape[-1])).reshape(-1, self.seed_channels, s, s)
         if self.channels_last:
             h = h.contiguous(memory_format=torch.channels_last)
-        for conv in self.convs:
-            h = F.interpolate(conv(h), scale_factor=2, mode="bilinear", align_corners=False)
-            h = F.leaky_relu(h, _LEAK, inplace=True)  # interpolate's backward does not need its output
-        img = self.out(h).permute(0, 2, 3, 1)  # NHWC, like the camera frames
+        img = run_in_chunks(self._upsample, h, self.conv_chunk).permute(0, 2, 3, 1)  # NHWC, like the camera frames
         return img.reshape(*lead, self.image_size, self.image_size, 3)

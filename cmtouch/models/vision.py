@@ -30,6 +30,17 @@ PAPER_CHANNELS: tuple[int, ...] = (8, 16, 32, 64)
 IMAGE_SIZE = 64
 
 
+def run_in_chunks(module: nn.Module, x: torch.Tensor, chunk: int) -> torch.Tensor:
+    """``module(x)`` computed ``chunk`` samples at a time along dim 0 (0: one call).
+
+    Why: a smaller conv call keeps its activations in cache, which can beat one
+    large call on CPU; per-sample modules (no batch statistics) give the same result.
+    """
+    if chunk <= 0 or x.shape[0] <= chunk:
+        return module(x)
+    return torch.cat([module(part) for part in x.split(chunk)])
+
+
 class ResidualBlock(nn.Module):
     """Three 3×3 convs (the first changes width, the other two carry a skip) then max-pool.
 
@@ -77,6 +88,7 @@ class VisionEncoder(nn.Module):
             raise ValueError("VisionEncoder: channels must list at least one block width")
         self.image_size = int(image_size)
         self.channels_last = bool(channels_last)
+        self.conv_chunk = 0  # frames per conv call (0: all in one call); results match one call to float noise
         widths = [3, *[int(c) for c in channels]]
         self.blocks = nn.Sequential(*[ResidualBlock(a, b) for a, b in zip(widths[:-1], widths[1:])])
         side = self.image_size
@@ -106,7 +118,7 @@ class VisionEncoder(nn.Module):
         # Centre to [-0.5, 0.5]; NHWC → logical NCHW (a view with channels_last strides).
         x = (x - 0.5).permute(0, 3, 1, 2)
         x = x.contiguous(memory_format=torch.channels_last if self.channels_last else torch.contiguous_format)
-        h = self.blocks(x)
+        h = run_in_chunks(self.blocks, x, self.conv_chunk)
         # flatten in (C, H, W) order whatever the memory format, so weights are layout-independent
         h = h.contiguous().flatten(1)
         return self.out(h).reshape(*lead, -1)

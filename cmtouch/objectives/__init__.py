@@ -7,8 +7,10 @@ from cmtouch.objectives.base import LatentBatch, Objective
 from cmtouch.objectives.registry import (
     LEARNING_RATES,
     OBJECTIVES,
+    PAPER_NAMES,
     UnknownObjectiveError,
     canonical_name,
+    config_problems,
     get_objective,
     learning_rate,
 )
@@ -16,10 +18,12 @@ from cmtouch.objectives.registry import (
 __all__ = [
     "LEARNING_RATES",
     "OBJECTIVES",
+    "PAPER_NAMES",
     "LatentBatch",
     "Objective",
     "UnknownObjectiveError",
     "canonical_name",
+    "config_problems",
     "get_objective",
     "learning_rate",
 ]

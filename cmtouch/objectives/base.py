@@ -11,10 +11,30 @@ training step is a pure function of (parameters, batch, generator seed).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 from torch import nn
+
+from cmtouch.objectives.common import to_device
+
+
+class RunShape(Protocol):
+    """What an objective's config check reads from a run's config (``PretrainConfig`` has all of it)."""
+
+    @property
+    def k(self) -> int:
+        """Vision steps sampled per sequence."""
+
+    @property
+    def image_size(self) -> int:
+        """Camera frame side."""
+
+    @property
+    def decoder_channels(self) -> Sequence[int]:
+        """CM-GEN decoder widths."""
 
 
 @dataclass(frozen=True)
@@ -42,9 +62,12 @@ class LatentBatch:
             raise ValueError(f"LatentBatch: v_steps must be [B={B}, K], got {tuple(self.v_steps.shape)}")
         if self.v_steps.dtype != torch.int64:
             raise ValueError(f"LatentBatch: v_steps must be int64, got {self.v_steps.dtype}")
-        if self.v_steps.numel() and (int(self.v_steps.min()) < 0 or int(self.v_steps.max()) >= T):
-            raise ValueError(f"LatentBatch: v_steps must lie in [0, {T}), got range "
-                             f"[{int(self.v_steps.min())}, {int(self.v_steps.max())}]")
+        if self.v_steps.device.type == "cpu":  # host steps (the trainer's): checked here, no device involved
+            if self.v_steps.numel() and (int(self.v_steps.min()) < 0 or int(self.v_steps.max()) >= T):
+                raise ValueError(f"LatentBatch: v_steps must lie in [0, {T}), got range "
+                                 f"[{int(self.v_steps.min())}, {int(self.v_steps.max())}]")
+        else:  # device steps: checked on the device, so the host never waits for them
+            torch._assert_async(((self.v_steps >= 0) & (self.v_steps < T)).all(), f"LatentBatch: v_steps must lie in [0, {T})")
         K = self.v_steps.shape[1]
         if self.v is not None and tuple(self.v.shape) != (B, K, self.x.shape[2]):
             raise ValueError(f"LatentBatch: v must be [B, K, D] = {(B, K, self.x.shape[2])}, got {tuple(self.v.shape)}")
@@ -77,7 +100,8 @@ def gather_steps(x: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
     Returns:
       [B, K, D].
     """
-    return x.gather(1, steps.to(x.device).unsqueeze(-1).expand(-1, -1, x.shape[-1]))
+    (steps,) = to_device([steps], x.device)
+    return x.gather(1, steps.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
 
 
 def require_vision(batch: LatentBatch, name: str) -> torch.Tensor:
@@ -98,6 +122,11 @@ class Objective(nn.Module):
     name: str = ""
     uses_vision: bool = True
     uses_frames: bool = False
+
+    @classmethod
+    def config_problems(cls, config: RunShape) -> list[str]:
+        """What in a run's config this objective cannot train with (one message each; none by default)."""
+        return []
 
     def forward(self, batch: LatentBatch, generator: torch.Generator | None = None) -> torch.Tensor:  # pragma: no cover
         """Returns the scalar loss of ``batch``; ``generator`` drives any pair sampling."""

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 
 from cmtouch.objectives.base import LatentBatch, Objective, gather_steps, require_vision
-from cmtouch.objectives.tcn import symmetric_npairs
+from cmtouch.objectives.common import symmetric_npairs
 
 
 def cmc_loss(v: torch.Tensor, x: torch.Tensor, v_steps: torch.Tensor) -> torch.Tensor:

@@ -18,18 +18,26 @@ paper init, 200 steps at lr 1e-4): concat 1.613 → 1.604 (−0.6 %), product
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import nn
 from torch.nn import functional as F
 
 from cmtouch.objectives.base import LatentBatch, Objective, require_vision
-from cmtouch.objectives.l3 import PairSet, mlp_head
+from cmtouch.objectives.common import PairSet, mlp_head, to_device
 
 INTERVALS: tuple[tuple[int, int], ...] = ((0, 0), (1, 1), (2, 3), (4, 5), (6, 200))
 
 
+@functools.cache
+def _bounds(device: torch.device) -> torch.Tensor:
+    """int64 [2, C]: the lower and upper edge of each interval, on ``device`` (built once per device)."""
+    return torch.tensor([[lo for lo, _ in INTERVALS], [hi for _, hi in INTERVALS]], device=device)
+
+
 def distance_class(distance: torch.Tensor | int) -> torch.Tensor:
-    """Interval index of absolute temporal distances.
+    """Interval index of absolute temporal distances (on the distances' device).
 
     Args:
       distance: int tensor (or int) of |i − j|.
@@ -38,13 +46,17 @@ def distance_class(distance: torch.Tensor | int) -> torch.Tensor:
       int64 tensor of class ids 0..4.
 
     Raises:
-      ValueError: a distance is negative or above 200.
+      ValueError: a distance is negative or above 200 (host tensors; device
+        tensors are checked on the device).
     """
     d = torch.as_tensor(distance, dtype=torch.int64)
-    if d.numel() and (int(d.min()) < 0 or int(d.max()) > INTERVALS[-1][1]):
-        raise ValueError(f"cmdc: distances must lie in [0, {INTERVALS[-1][1]}], got range [{int(d.min())}, {int(d.max())}]")
-    uppers = torch.tensor([hi for _, hi in INTERVALS])
-    return torch.bucketize(d, uppers, right=False)
+    top = INTERVALS[-1][1]
+    if d.device.type == "cpu":
+        if d.numel() and (int(d.min()) < 0 or int(d.max()) > top):
+            raise ValueError(f"cmdc: distances must lie in [0, {top}], got range [{int(d.min())}, {int(d.max())}]")
+    else:
+        torch._assert_async(((d >= 0) & (d <= top)).all(), f"cmdc: distances must lie in [0, {top}]")
+    return torch.bucketize(d, _bounds(d.device)[1], right=False)
 
 
 def _feasible(steps: torch.Tensor, T: int) -> torch.Tensor:
@@ -57,15 +69,21 @@ def _feasible(steps: torch.Tensor, T: int) -> torch.Tensor:
 def sample_cmdc_pairs(v_steps: torch.Tensor, T: int, generator: torch.Generator | None = None) -> PairSet:
     """Samples B·K distance-classification pairs balanced over the intervals.
 
+    Host ``v_steps`` (the trainer's) are sampled on the host with the
+    generator; device ``v_steps`` on the device (``_sample_on_device``: the
+    same distribution, no host read, its uniforms drawn where the generator
+    lives).
+
     Args:
       v_steps: int64 [B, K] time step of each vision latent.
       T: touch steps per sequence.
-      generator: CPU generator for the draws.
+      generator: drives the draws.
 
     Returns:
-      ``PairSet`` with int64 class labels.
+      ``PairSet`` with int64 class labels, on ``v_steps``' device.
     """
-    v_steps = v_steps.cpu()
+    if v_steps.device.type != "cpu":
+        return _sample_on_device(v_steps, T, generator)
     B, K = v_steps.shape
     n = B * K
     steps = v_steps.reshape(-1)
@@ -87,10 +105,45 @@ def sample_cmdc_pairs(v_steps: torch.Tensor, T: int, generator: torch.Generator 
     return PairSet(v_index=anchor, x_seq=anchor // K, x_step=x_step, label=label)
 
 
+def _nth_true(mask: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Per row of ``mask`` [P, M], the index of a True drawn uniformly by ``u`` [P] in [0, 1) (no host read)."""
+    count = mask.sum(1)
+    r = torch.minimum((u * count).long(), count - 1)  # which True, 0-based
+    return (mask.long().cumsum(1) <= r[:, None]).sum(1)  # positions before the (r+1)-th True
+
+
+def _sample_on_device(v_steps: torch.Tensor, T: int, generator: torch.Generator | None) -> PairSet:
+    """``sample_cmdc_pairs`` on ``v_steps``' device: balanced classes, anchors and steps drawn by inverse CDF.
+
+    Same rules as the host sampler (classes rotate from a random offset over
+    the reachable intervals; an anchor uniform among those that can reach the
+    class; a touch step uniform within the interval), from 2·B·K + 1 uniforms.
+    """
+    dev = v_steps.device
+    B, K = v_steps.shape
+    n = B * K
+    C = len(INTERVALS)
+    steps = v_steps.reshape(-1)
+    d = (torch.arange(T, device=dev)[None, :] - steps[:, None]).abs()  # [n, T]
+    lo, hi = _bounds(dev)
+    inside = (d[:, None, :] >= lo[None, :, None]) & (d[:, None, :] <= hi[None, :, None])  # [n, C, T]
+    reach = inside.any(2)  # [n, C]
+    usable = reach.any(0)  # [C]
+    classes = (torch.arange(C, device=dev) + C * (~usable).long()).argsort()  # usable classes first, in order
+    u_dev = generator.device if generator is not None else dev
+    (u,) = to_device([torch.rand(2 * n + 1, generator=generator, device=u_dev)], dev)
+    m = usable.sum()
+    offset = torch.minimum((u[0] * m).long(), m - 1)
+    label = classes[(torch.arange(n, device=dev) + offset) % m]
+    anchor = _nth_true(reach[:, label].T, u[1 : n + 1])
+    x_step = _nth_true(inside[anchor, label], u[n + 1 :])
+    return PairSet(v_index=anchor, x_seq=anchor // K, x_step=x_step, label=label)
+
+
 def pair_product(v: torch.Tensor, x: torch.Tensor, pairs: PairSet) -> torch.Tensor:
     """v ⊙ x of every pair: [P, D]."""
-    dev = x.device
-    return v.reshape(-1, v.shape[-1])[pairs.v_index.to(dev)] * x[pairs.x_seq.to(dev), pairs.x_step.to(dev)]
+    pairs = pairs.to(x.device)
+    return v.reshape(-1, v.shape[-1])[pairs.v_index] * x[pairs.x_seq, pairs.x_step]
 
 
 def cmdc_loss(head: nn.Module, v: torch.Tensor, x: torch.Tensor, pairs: PairSet) -> torch.Tensor:
@@ -105,8 +158,8 @@ def cmdc_loss(head: nn.Module, v: torch.Tensor, x: torch.Tensor, pairs: PairSet)
     Returns:
       Scalar mean cross-entropy.
     """
-    logits = head(pair_product(v, x, pairs))
-    return F.cross_entropy(logits, pairs.label.to(logits.device))
+    pairs = pairs.to(x.device)
+    return F.cross_entropy(head(pair_product(v, x, pairs)), pairs.label)
 
 
 class CMDC(Objective):

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from cmtouch.models.decoder import PAPER_CHANNELS, Decoder
-from cmtouch.objectives.base import LatentBatch, Objective, gather_steps
+from cmtouch.objectives.base import LatentBatch, Objective, RunShape, gather_steps
 
 
 def frame_target(frames: torch.Tensor) -> torch.Tensor:
@@ -53,6 +53,12 @@ class GEN(Objective):
     name = "gen"
     uses_vision = False
     uses_frames = True
+
+    @classmethod
+    def config_problems(cls, config: RunShape) -> list[str]:
+        """The decoder doubles a 2×2 seed once per conv: its frames must be the data's size."""
+        side = 2 * 2 ** len(config.decoder_channels)
+        return [] if config.image_size == side else [f"the gen decoder makes {side}-pixel frames, image_size is {config.image_size}"]
 
     def __init__(self, latent_dim: int = 128, channels: Sequence[int] = PAPER_CHANNELS, channels_last: bool = True) -> None:
         super().__init__()

@@ -12,30 +12,14 @@ binary cross-entropy.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 from torch.nn import functional as F
 
 from cmtouch.objectives.base import LatentBatch, Objective, require_vision
+from cmtouch.objectives.common import PairSet, mlp_head, to_device
 
-
-@dataclass(frozen=True)
-class PairSet:
-    """Vision/touch pairs, all int64 [P] (float ``label`` for L3, class ids for CMDC).
-
-    Attributes:
-      v_index: flat index into the B·K vision latents (b·K + k).
-      x_seq: sequence of the touch latent.
-      x_step: time step of the touch latent.
-      label: target per pair.
-    """
-
-    v_index: torch.Tensor
-    x_seq: torch.Tensor
-    x_step: torch.Tensor
-    label: torch.Tensor
+__all__ = ["PairSet", "L3", "l3_loss", "mlp_head", "pair_features", "sample_l3_pairs"]
 
 
 def sample_l3_pairs(v_steps: torch.Tensor, T: int, generator: torch.Generator | None = None) -> PairSet:
@@ -44,7 +28,7 @@ def sample_l3_pairs(v_steps: torch.Tensor, T: int, generator: torch.Generator | 
     Args:
       v_steps: int64 [B, K] time step of each vision latent.
       T: touch steps per sequence.
-      generator: CPU generator for the draws.
+      generator: drives the draws (they run on its device; the pairs on ``v_steps``' device).
 
     Returns:
       ``PairSet`` of 2·B·K pairs (positives first), ``label`` float 1/0.
@@ -52,41 +36,53 @@ def sample_l3_pairs(v_steps: torch.Tensor, T: int, generator: torch.Generator | 
     Raises:
       ValueError: B = 1 and T = 1 (no negative exists).
     """
-    v_steps = v_steps.cpu()
     B, K = v_steps.shape
     if B == 1 and T == 1:
         raise ValueError("l3: need at least 2 sequences or 2 steps to form negatives")
     n = B * K
-    anchor = torch.arange(n)
+    dev = v_steps.device
+    within, shift_t, other_t, shift_b = to_device(_l3_draws(n, B, T, generator, dev), dev)
+    anchor = torch.arange(n, device=dev)
     seq = anchor // K
     step = v_steps.reshape(-1)
-    # which anchors get a within-episode negative: a random half (all if B = 1, none if T = 1)
-    if B == 1:
-        within = torch.ones(n, dtype=torch.bool)
-    elif T == 1:
-        within = torch.zeros(n, dtype=torch.bool)
-    else:
-        within = torch.zeros(n, dtype=torch.bool)
-        within[torch.randperm(n, generator=generator)[: n // 2]] = True
-    shift_t = torch.randint(1, max(T, 2), (n,), generator=generator)  # i ≠ j within the episode
-    other_t = torch.randint(0, T, (n,), generator=generator)
-    shift_b = torch.randint(1, max(B, 2), (n,), generator=generator)  # b' ≠ b
-    neg_seq = torch.where(within, seq, (seq + shift_b) % B)
-    neg_step = torch.where(within, (step + shift_t) % T, other_t)
+    neg_seq = torch.where(within.bool(), seq, (seq + shift_b) % B)
+    neg_step = torch.where(within.bool(), (step + shift_t) % T, other_t)
     return PairSet(
         v_index=torch.cat([anchor, anchor]),
         x_seq=torch.cat([seq, neg_seq]),
         x_step=torch.cat([step, neg_step]),
-        label=torch.cat([torch.ones(n), torch.zeros(n)]),
+        label=torch.cat([torch.ones(n, device=dev), torch.zeros(n, device=dev)]),
     )
+
+
+def _l3_draws(n: int, B: int, T: int, generator: torch.Generator | None, device: torch.device) -> list[torch.Tensor]:
+    """The random draws of one batch's negatives, int64 [n] each, on the generator's device.
+
+    Returns ``[within, shift_t, other_t, shift_b]``: whether each anchor's
+    negative is within its episode (a random half; all if B = 1, none if
+    T = 1), the step shift of a within-episode negative (i ≠ j), the step of
+    an across-episode one, and the sequence shift of an across-episode one
+    (b' ≠ b). They depend on the shapes only, so they are drawn where the
+    generator lives and reach ``v_steps``' device in one copy.
+    """
+    dev = generator.device if generator is not None else device
+    if B == 1:
+        within = torch.ones(n, dtype=torch.int64, device=dev)
+    elif T == 1:
+        within = torch.zeros(n, dtype=torch.int64, device=dev)
+    else:
+        within = torch.zeros(n, dtype=torch.int64, device=dev)
+        within[torch.randperm(n, generator=generator, device=dev)[: n // 2]] = 1
+    shift_t = torch.randint(1, max(T, 2), (n,), generator=generator, device=dev)
+    other_t = torch.randint(0, T, (n,), generator=generator, device=dev)
+    shift_b = torch.randint(1, max(B, 2), (n,), generator=generator, device=dev)
+    return [within, shift_t, other_t, shift_b]
 
 
 def pair_features(v: torch.Tensor, x: torch.Tensor, pairs: PairSet) -> torch.Tensor:
     """concat(v, x) of every pair: [P, 2D]."""
-    dev = x.device
-    vv = v.reshape(-1, v.shape[-1])[pairs.v_index.to(dev)]
-    xx = x[pairs.x_seq.to(dev), pairs.x_step.to(dev)]
-    return torch.cat([vv, xx], dim=-1)
+    pairs = pairs.to(x.device)
+    return torch.cat([v.reshape(-1, v.shape[-1])[pairs.v_index], x[pairs.x_seq, pairs.x_step]], dim=-1)
 
 
 def l3_loss(head: nn.Module, v: torch.Tensor, x: torch.Tensor, pairs: PairSet) -> torch.Tensor:
@@ -101,13 +97,9 @@ def l3_loss(head: nn.Module, v: torch.Tensor, x: torch.Tensor, pairs: PairSet) -
     Returns:
       Scalar mean BCE.
     """
+    pairs = pairs.to(x.device)
     logits = head(pair_features(v, x, pairs)).squeeze(-1)
     return F.binary_cross_entropy_with_logits(logits, pairs.label.to(logits))
-
-
-def mlp_head(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
-    """The paper's 2-layer MLP (ReLU) + linear output."""
-    return nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
 
 
 class L3(Objective):

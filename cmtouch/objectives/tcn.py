@@ -10,27 +10,11 @@ temperature: the paper's formula.
 from __future__ import annotations
 
 import torch
-from torch.nn import functional as F
 
-from cmtouch.objectives.base import LatentBatch, Objective, gather_steps, require_vision
+from cmtouch.objectives.base import LatentBatch, Objective, RunShape, gather_steps, require_vision
+from cmtouch.objectives.common import symmetric_npairs
 
-
-def symmetric_npairs(a: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-    """Symmetric n-pairs loss over the last-but-one axis.
-
-    Args:
-      a: [..., N, D] anchors (touch).
-      p: [..., N, D] positives (vision), ``p[..., m]`` pairs with ``a[..., m]``.
-
-    Returns:
-      Scalar: mean over groups and anchors of ½(CE(a→p) + CE(p→a)).
-    """
-    logits = a @ p.transpose(-1, -2)  # [..., N, N]
-    n = logits.shape[-1]
-    target = torch.arange(n, device=logits.device).expand(logits.shape[:-1]).reshape(-1)
-    ab = F.cross_entropy(logits.reshape(-1, n), target)
-    ba = F.cross_entropy(logits.transpose(-1, -2).reshape(-1, n), target)
-    return 0.5 * (ab + ba)
+__all__ = ["TCN", "symmetric_npairs", "tcn_loss"]
 
 
 def tcn_loss(v: torch.Tensor, x: torch.Tensor, v_steps: torch.Tensor) -> torch.Tensor:
@@ -56,6 +40,11 @@ class TCN(Objective):
     """Time-contrastive n-pairs objective (no parameters)."""
 
     name = "tcn"
+
+    @classmethod
+    def config_problems(cls, config: RunShape) -> list[str]:
+        """TCN's negatives are the other sampled steps of a sequence: it needs K ≥ 2."""
+        return [] if config.k >= 2 else ["tcn needs vision_steps >= 2 (negatives come from the sampled steps)"]
 
     def forward(self, batch: LatentBatch, generator: torch.Generator | None = None) -> torch.Tensor:
         """Returns the symmetric within-sequence n-pairs loss (``generator`` unused)."""
