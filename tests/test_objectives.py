@@ -306,7 +306,7 @@ def test_cpc_device_path_equals_host_path(name: str) -> None:
         (g_host,) = torch.autograd.grad(host, v)
         dev = _device_planned_loss(obj.predictors, obj.offsets, v, x, steps)
         (g_dev,) = torch.autograd.grad(dev, v)
-        assert float(dev) == pytest.approx(float(host), rel=1e-12)
+        assert float(dev.detach()) == pytest.approx(float(host.detach()), rel=1e-12)
         torch.testing.assert_close(g_dev, g_host, rtol=1e-10, atol=1e-12)
 
 

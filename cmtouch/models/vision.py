@@ -18,7 +18,7 @@ After four blocks a frame is 64×4×4 = 1024 numbers, linearly mapped to 128.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
@@ -30,7 +30,7 @@ PAPER_CHANNELS: tuple[int, ...] = (8, 16, 32, 64)
 IMAGE_SIZE = 64
 
 
-def run_in_chunks(module: nn.Module, x: torch.Tensor, chunk: int) -> torch.Tensor:
+def run_in_chunks(module: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, chunk: int) -> torch.Tensor:
     """``module(x)`` computed ``chunk`` samples at a time along dim 0 (0: one call).
 
     Why: a smaller conv call keeps its activations in cache, which can beat one
