@@ -56,9 +56,9 @@ class _Runner:
 
         from cmtouch.data.synthetic import synthetic_paired_episodes
         from cmtouch.models.touch import Normalizer
-        from cmtouch.train import CrossModalModel, EpisodeBatches, PretrainConfig, _pair_generator, _prefetched
+        from cmtouch.train import CrossModalModel, EpisodeBatches, PretrainConfig, pair_generator, prefetched
 
-        self.torch, self.pair_generator = torch, _pair_generator
+        self.torch, self.pair_generator = torch, pair_generator
         B, T, K = SETTINGS[setting]
         naive = variant == "baseline"
         self.cfg = PretrainConfig(objective=objective, batch_size=B, seq_len=T, vision_steps=0 if K == T else K,
@@ -69,7 +69,7 @@ class _Runner:
         torch.manual_seed(0)
         self.model = CrossModalModel(self.cfg, Normalizer.from_arrays(source.touch))
         self.opt = torch.optim.Adam(self.model.parameters(), lr=self.cfg.learning_rate)
-        self.batches = _prefetched(source, 1, total_steps, self.cfg.prefetch, pin=False)
+        self.batches = prefetched(source, 1, total_steps, self.cfg.prefetch, pin=False)
         self.autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=variant == "bf16")
         self.times: list[float] = []
         self.loss = float("nan")

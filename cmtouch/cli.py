@@ -13,7 +13,7 @@ import sys
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("cmtouch.collect.cli", "collect episodes into official-schema TFRecords"),
     "inspect": ("cmtouch.data.inspect", "validate and summarise TFRecord files"),
-    "pretrain": ("cmtouch.train", "pretrain a touch encoder with a cross-modal objective"),
+    "pretrain": ("cmtouch.train.cli", "pretrain a touch encoder with a cross-modal objective"),
     "fewshot": ("cmtouch.evaluate.cli", "run one few-shot experiment"),
 }
 

@@ -679,7 +679,7 @@ def test_weights_that_are_not_finite_never_become_a_checkpoint(tmp_path):
     config = train.PretrainConfig(objective="cmc", out_dir=str(tmp_path), steps=1, batch_size=2, seq_len=8,
                                   vision_steps=2, prefetch=0)
     source = train.EpisodeBatches(synthetic_paired_episodes(4, 8, 0), 2, 8, 2)
-    run = train._Run(config, tmp_path, {}, torch.device("cpu"), train.DistInfo())
+    run = train.Run(config, tmp_path, {}, torch.device("cpu"), train.DistInfo())
     state = run.restore(source, None)
     run.save(state, 0)  # finite: written
     with torch.no_grad():  # a finite loss whose gradient was not (sqrt at 0, say): NaN weights

@@ -244,21 +244,21 @@ def test_changed_config_is_moved_aside_not_lost(tmp_path):
 
 
 def test_rng_state_of_a_cpu_run_holds_no_cuda_state_and_restores_any_saved_one() -> None:
-    from cmtouch.train import _rng_state, _set_rng_state
+    from cmtouch.train.checkpoint import rng_state, set_rng_state
 
-    state = _rng_state(torch.device("cpu"))
+    state = rng_state(torch.device("cpu"))
     assert "cuda" not in state
     expected = torch.rand(3)
     torch.set_rng_state(state["torch"])
     # A checkpoint written on 8 GPUs resumes on a CPU (or on one GPU): only states that exist are restored.
-    _set_rng_state({**state, "cuda": [torch.zeros(16, dtype=torch.uint8)] * 8}, torch.device("cpu"))
+    set_rng_state({**state, "cuda": [torch.zeros(16, dtype=torch.uint8)] * 8}, torch.device("cpu"))
     assert torch.equal(torch.rand(3), expected)
 
 
 def test_cuda_requested_on_a_cpu_build_says_how_to_install(monkeypatch) -> None:
-    from cmtouch.train import _device
+    from cmtouch.train.distributed import resolve_device
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     monkeypatch.setattr(torch.version, "cuda", None)
     with pytest.raises(ValueError, match="CPU build.*make install TORCH="):
-        _device(PretrainConfig(device="cuda"), 0)
+        resolve_device(PretrainConfig(device="cuda"), 0)

@@ -25,13 +25,16 @@ this run under ``--out/report``.
 from __future__ import annotations
 
 import argparse
+import inspect
 import sys
 from pathlib import Path
 
 from cmtouch.data.splits import SHOTS
 from cmtouch.evaluate import experiments as ex
+from cmtouch.evaluate.features import POOLINGS
 from cmtouch.evaluate.fewshot import FewShotConfig
 from cmtouch.evaluate.run import BASELINES, canonical_method, run_experiment
+from cmtouch.train.arguments import Flag, add_config_arguments, config_values
 
 
 def _objectives() -> tuple[str, ...]:
@@ -40,37 +43,42 @@ def _objectives() -> tuple[str, ...]:
     return OBJECTIVES
 
 
-def _parser() -> argparse.ArgumentParser:
+# run_experiment's own defaults: the command line repeats none of them.
+_RUN = inspect.signature(run_experiment).parameters
+
+
+def parser() -> argparse.ArgumentParser:
+    """The parser of ``cmtouch fewshot``: the experiment, its methods and inputs, and every
+    :class:`FewShotConfig` field as a flag generated from the field (type, default, docstring help)."""
     p = argparse.ArgumentParser(prog="cmtouch fewshot", description=__doc__.split("\n\n")[0])
     p.add_argument("--experiment", required=True, help=f"one of: {', '.join(ex.EXPERIMENTS)}")
     p.add_argument("--objective", action="append", required=True,
                    help="objective or baseline (raw, scratch, random); repeatable; 'all' = every one")
     p.add_argument("--dataset", choices=ex.DATASETS, action="append",
                    help="within/unseen: evaluated dataset; cross: pretraining dataset (default: both)")
-    p.add_argument("--shots", type=int, nargs="+", default=list(SHOTS))
-    p.add_argument("--seeds", type=int, default=3, help="few-shot seeds (subset draw + classifier init)")
+    p.add_argument("--shots", type=int, nargs="+", default=list(_RUN["shots"].default))
+    p.add_argument("--seeds", type=int, default=_RUN["seeds"].default, help="few-shot seeds (subset draw + classifier init)")
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--data", type=Path, help="dataset root (see module doc)")
     p.add_argument("--checkpoints", type=Path, help="pretraining checkpoint root (see module doc)")
     p.add_argument("--cache", type=Path, help="feature cache dir (default: OUT/features)")
-    p.add_argument("--pooling", choices=("auto", "last", "mean", "last+mean"), default="last",
-                   help="headline episode feature; auto = chosen on validation episodes by the within experiment")
     p.add_argument("--feature-variants", action="store_true", help="also report the other episode features (<method>@<pooling>)")
     p.add_argument("--no-source-variants", dest="source_variants", action="store_false",
                    help="unseen / cross: do not also report the frozen encoders under the source set's input statistics "
                         "(<method>~src)")
-    p.add_argument("--pretrain-steps", type=int, default=None, help="checkpoint step (default: each run's configured final step)")
-    p.add_argument("--pretrain-seeds", type=int, nargs="+", default=[0], help="pretraining seeds to evaluate")
-    p.add_argument("--steps", type=int, default=FewShotConfig.steps, help="max MLP steps (paper: 50000)")
-    p.add_argument("--encoder-steps", type=int, default=FewShotConfig.encoder_steps, help="cap for scratch / fine-tune")
-    p.add_argument("--batch-size", type=int, default=None, help="MLP minibatch (default: full batch)")
-    p.add_argument("--lr", type=float, default=FewShotConfig.lr)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--root-seed", type=int, default=0)
+    p.add_argument("--pretrain-steps", type=int, default=_RUN["pretrain_steps"].default,
+                   help="checkpoint step (default: each run's configured final step)")
+    p.add_argument("--pretrain-seeds", type=int, nargs="+", default=list(_RUN["pretrain_seeds"].default),
+                   help="pretraining seeds to evaluate")
+    p.add_argument("--root-seed", type=int, default=_RUN["root_seed"].default)
     p.add_argument("--finetune", action="store_true", help="add <objective>+finetune")
     p.add_argument("--probes", action="store_true", help="add <objective>+linear and <objective>+knn")
     p.add_argument("--report", action="store_true", help="also write tables, figures and findings to OUT/report")
     p.add_argument("--progress", action="store_true")
+    add_config_arguments(p, FewShotConfig, {
+        "pooling": Flag(choices=("auto", *POOLINGS),
+                        help="headline episode feature; auto = chosen on validation episodes by the within experiment"),
+    })
     return p
 
 
@@ -83,8 +91,7 @@ def main(argv: list[str]) -> int:
     Returns:
       0 on success, 2 on a usage error.
     """
-    p = _parser()
-    args = p.parse_args(argv)
+    args = parser().parse_args(argv)
     if args.experiment not in ex.EXPERIMENTS:
         print(f"cmtouch fewshot: unknown experiment {args.experiment!r}; valid: {', '.join(ex.EXPERIMENTS)}", file=sys.stderr)
         return 2
@@ -93,8 +100,7 @@ def main(argv: list[str]) -> int:
         for o in args.objective:
             names += list(_objectives()) + list(BASELINES) if o == "all" else [canonical_method(o)]
         names = list(dict.fromkeys(names))
-        config = FewShotConfig(steps=args.steps, encoder_steps=args.encoder_steps, batch_size=args.batch_size,
-                               lr=args.lr, pooling=args.pooling, device=args.device)
+        config = FewShotConfig(**config_values(FewShotConfig, args))
     except ValueError as e:
         print(f"cmtouch fewshot: {e}", file=sys.stderr)
         return 2

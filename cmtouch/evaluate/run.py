@@ -106,7 +106,7 @@ def find_checkpoint(root: str | Path, objective: str, dataset: str, subset: str,
       FileNotFoundError: no checkpoint of that step (the message lists the steps present).
       ValueError: the checkpoint was written by another objective or seed.
     """
-    from cmtouch.train import checkpoint_path, list_checkpoints, load_checkpoint
+    from cmtouch.train.checkpoint import checkpoint_path, list_checkpoints, load_checkpoint
 
     d = run_dir(root, objective, dataset, subset, pretrain_seed)
     found = list_checkpoints(d)
@@ -147,7 +147,7 @@ class SourceEncoder:
 
 def load_source_encoder(ckpt: Path) -> SourceEncoder:
     """The touch encoder of a checkpoint, its normaliser and its pretraining budget."""
-    from cmtouch.train import load_checkpoint, load_encoder
+    from cmtouch.train.checkpoint import load_checkpoint, load_encoder
 
     encoder, normalizer = load_encoder(ckpt)
     meta = load_checkpoint(ckpt)
@@ -489,7 +489,7 @@ def random_encoder_of(root: Path | None, objectives: Sequence[str], dataset: str
       FileNotFoundError: the run has checkpoints but none kept step 0 (pretrained before every run kept it).
     """
     from cmtouch.objectives.registry import OBJECTIVES
-    from cmtouch.train import list_checkpoints
+    from cmtouch.train.checkpoint import list_checkpoints
 
     candidates = list(dict.fromkeys([*objectives, *OBJECTIVES])) if root is not None else []
     runs = [run_dir(root, o, dataset, subset, seed) for o in candidates]
