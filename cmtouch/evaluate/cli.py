@@ -29,7 +29,6 @@ import inspect
 import sys
 from pathlib import Path
 
-from cmtouch.data.splits import SHOTS
 from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate.features import POOLINGS
 from cmtouch.evaluate.fewshot import FewShotConfig
