@@ -108,10 +108,10 @@ def _unwrap(name: str, tp: Any) -> tuple[Callable[[str], Any], bool]:
         tp = args[0]
     many = typing.get_origin(tp) is tuple
     if many:
-        args = typing.get_args(tp)
-        if len(args) != 2 or args[1] is not Ellipsis:
+        items = typing.get_args(tp)
+        if len(items) != 2 or items[1] is not Ellipsis:
             raise TypeError(f"{name}: cannot make a flag of {tp} (tuple[X, ...] only)")
-        tp = args[0]
+        tp = items[0]
     if tp not in (int, float, str, bool):
         raise TypeError(f"{name}: cannot make a flag of {tp}")
     return tp, many

@@ -17,7 +17,7 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -79,7 +79,7 @@ def run_identity(config: PretrainConfig, verify: bool = True) -> dict[str, Any]:
 
 def rng_state(device: torch.device | None = None) -> dict[str, Any]:
     """The global RNG states; the CUDA state only of ``device`` when it is a GPU (a CPU run never initialises CUDA)."""
-    np_state = np.random.get_state()
+    np_state = cast("tuple[str, np.ndarray, int, int, float]", np.random.get_state(legacy=True))  # the tuple form
     state: dict[str, Any] = {
         "torch": torch.get_rng_state(),
         "numpy": {"name": str(np_state[0]), "keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
