@@ -91,7 +91,7 @@ def _argument(name: str, tp: Any, default: Any, flag: Flag) -> tuple[tuple[str, 
     names = flag.names or (f"--{dashed}",)
     kwargs: dict[str, Any] = {"required": True} if flag.required else {"default": default}
     if many:
-        kwargs.update(nargs="+", type=_items(base, names[0]), action=_Concatenate, metavar=base.__name__.upper())
+        kwargs.update(nargs="+", type=_items(base), action=_Concatenate, metavar=base.__name__.upper())
     else:
         kwargs["type"] = base
     if flag.choices is not None:
@@ -117,7 +117,7 @@ def _unwrap(name: str, tp: Any) -> tuple[Callable[[str], Any], bool]:
     return tp, many
 
 
-def _items(kind: Callable[[str], Any], option: str) -> Callable[[str], tuple[Any, ...]]:
+def _items(kind: Callable[[str], Any]) -> Callable[[str], tuple[Any, ...]]:
     """A converter of one command-line word, ``"0,1"`` or ``"0"``, to a tuple of ``kind``."""
     what = "an integer" if kind is int else "a number" if kind is float else "a value"
 
@@ -128,7 +128,7 @@ def _items(kind: Callable[[str], Any], option: str) -> Callable[[str], tuple[Any
                 try:
                     out.append(kind(part.strip()))
                 except ValueError:
-                    raise argparse.ArgumentTypeError(f"{option}: {part!r} is not {what}") from None
+                    raise argparse.ArgumentTypeError(f"{part!r} is not {what}") from None  # argparse names the flag
         return tuple(out)
 
     return convert
