@@ -262,3 +262,16 @@ def test_cuda_requested_on_a_cpu_build_says_how_to_install(monkeypatch) -> None:
     monkeypatch.setattr(torch.version, "cuda", None)
     with pytest.raises(ValueError, match="CPU build.*make install TORCH="):
         resolve_device(PretrainConfig(device="cuda"), 0)
+
+
+def test_auto_precision_is_bf16_only_where_the_cpu_has_bf16_instructions(monkeypatch) -> None:
+    from cmtouch.train import resolve_precision
+
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    # oneDNN says yes on AVX-512 CPUs that only emulate bf16; auto must not follow it there.
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: True, raising=False)
+    assert resolve_precision("auto", cpu) == "fp32"
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
+    assert resolve_precision("auto", cpu) == "bf16" and resolve_precision("fp32", cpu) == "fp32"

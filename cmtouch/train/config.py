@@ -18,7 +18,7 @@ from cmtouch.data.schema import TOUCH_INPUT_KEYS
 from cmtouch.models.decoder import PAPER_CHANNELS as DECODER_CHANNELS
 from cmtouch.models.touch import PAPER_HIDDEN
 from cmtouch.models.vision import PAPER_CHANNELS as VISION_CHANNELS
-from cmtouch.objectives.registry import canonical_name, learning_rate
+from cmtouch.objectives.registry import canonical_name, config_problems, learning_rate
 
 PRECISIONS = ("fp32", "bf16", "auto")
 
@@ -95,10 +95,8 @@ class PretrainConfig:
             (self.touch_hidden[-1] == self.latent_dim if self.touch_hidden else False,
              f"touch_hidden must end with latent_dim={self.latent_dim}, got {self.touch_hidden}"),
             (self.lr is None or (math.isfinite(self.lr) and self.lr > 0), f"lr must be a finite positive number, got {self.lr}"),
-            (self.objective != "gen" or self.image_size == 2 * 2 ** len(self.decoder_channels),
-             f"the gen decoder makes {2 * 2 ** len(self.decoder_channels)}-pixel frames, image_size is {self.image_size}"),
-            (self.objective != "tcn" or self.k >= 2, "tcn needs vision_steps >= 2 (negatives come from the sampled steps)"),
         ]
+        checks += [(False, problem) for problem in config_problems(self.objective, self)]  # the objective's own
         for ok, msg in checks:
             if not ok:
                 raise ValueError(f"PretrainConfig: {msg}")

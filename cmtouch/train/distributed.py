@@ -56,21 +56,26 @@ def init_distributed(force: bool | None = None, device_type: str = "cpu") -> Dis
 
 def resolve_precision(precision: str, device: torch.device) -> str:
     """``auto`` → ``bf16`` where the device computes bf16 natively (CUDA with bf16, a CPU with AMX or
-    AVX512-BF16, as oneDNN reports), else ``fp32``; other values are returned as they are.
+    AVX512-BF16), else ``fp32``; other values are returned as they are.
 
-    Measured (benchmarks/train_throughput.py, 8 × 50, K = 10, one thread, Intel Xeon with AMX, loaded
-    machine): bf16 1.5–2.3× faster per step than fp32 over the seven objectives; on CPUs without
-    native bf16 it is slower, hence the check at run time.
+    Native, not emulated: oneDNN's own check (``_is_mkldnn_bf16_supported``)
+    also says yes on AVX-512 CPUs without bf16 instructions, where bf16 is
+    emulated and slower than fp32 (docs/deviations.md, "precision").
     """
     if precision != "auto":
         return precision
     if device.type == "cuda":
         # Native bf16 only (Ampere and newer): with emulation counted, V100 / T4 would say yes and run slower.
         return "bf16" if torch.cuda.is_bf16_supported(including_emulation=False) else "fp32"
+    return "bf16" if cpu_has_native_bf16() else "fp32"
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU has bf16 instructions (AVX512-BF16 or AMX tiles), as torch's CPU probe reports."""
     try:
-        return "bf16" if torch.ops.mkldnn._is_mkldnn_bf16_supported() else "fp32"
-    except (AttributeError, RuntimeError):
-        return "fp32"
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:  # an older torch without the probes: do not guess
+        return False
 
 
 def resolve_device(config: PretrainConfig, local_rank: int) -> torch.device:
