@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -235,3 +237,86 @@ def test_sklearn_and_torch_probe_agree():
 def test_fewshot_config_rejects_negative_threads():
     with pytest.raises(ValueError, match="num_threads"):
         FS.FewShotConfig(num_threads=-1)
+
+
+# ----------------------------------------------------------------------------- batched fits, device-side indices
+
+BATCHED = FS.FewShotConfig(hidden=(16, 16), lr=3e-2, steps=60, batch_size=8, eval_every=5, patience=2)
+
+
+def _hard_tasks(shots: tuple[int, ...], seeds: int, c: int = 3, d: int = 6) -> list[FS.FrozenTask]:
+    """Overlapping classes at a high learning rate, so validation losses turn and early stopping varies by seed."""
+    out = []
+    for k in shots:
+        for s in range(seeds):
+            x, y = blobs(k + 6, c, d, sep=0.6, seed=100 * k + s)
+            train = np.concatenate([np.flatnonzero(y == j)[:k] for j in range(c)])
+            test = np.setdiff1d(np.arange(y.size), train)
+            out.append(FS.FrozenTask(x[train], y[train], x[test], y[test], c, seed=7 * s + k))
+    return out
+
+
+def _jobs(tasks: list[FS.FrozenTask], config: FS.FewShotConfig, with_val: bool) -> list[FS._Job]:
+    jobs = []
+    for t in tasks:
+        p = FS._prepare(t, config, torch.device("cpu"))
+        val = (p.x[p.va], p.y[p.va]) if with_val and p.va is not None else None
+        x, y = (p.x[p.tr], p.y[p.tr]) if val is not None else (p.x, p.y)
+        jobs.append(FS._Job(p.fresh(), x, y, config.steps, FS._generator(p.seed, p.x.device), val))
+    return jobs
+
+
+def test_a_batched_group_ends_with_each_separate_fits_weights():
+    tasks = _hard_tasks((5, 10), 3)  # 15 and 30 episodes: minibatches of 8 from either
+    kw = dict(batch_size=BATCHED.batch_size, lr=BATCHED.lr, eval_every=BATCHED.eval_every, patience=BATCHED.patience,
+              eval_batch=BATCHED.eval_batch_size)
+    for with_val in (True, False):
+        separate, grouped = _jobs(tasks, BATCHED, with_val), _jobs(tasks, BATCHED, with_val)
+        for j in separate:
+            j.used = FS._fit(j.model, j.x, j.y, steps=j.steps, gen=j.gen, val=j.val, **kw)
+        FS._fit_group(grouped, **kw)
+        assert [j.used for j in grouped] == [j.used for j in separate]
+        if with_val:  # members stopped early at different steps: each left the group with its own best state
+            assert len({j.used for j in separate}) > 1 and min(j.used for j in separate) < BATCHED.steps
+        for a, b in zip(separate, grouped):
+            dw = max(float((p - q).abs().max()) for p, q in zip(a.model.state_dict().values(), b.model.state_dict().values()))
+            assert dw <= 1e-6
+
+
+def test_fewshot_frozen_many_equals_fewshot_frozen_task_by_task():
+    tasks = _hard_tasks((1, 5, 10), 3)  # 1-shot: full batch, no validation; 5 and 10: carve, early stop, refit
+    for config in (BATCHED, dataclasses.replace(BATCHED, refit=False), dataclasses.replace(BATCHED, batch_size=None)):
+        alone = [FS.fewshot_frozen(t.train_x, t.train_y, t.test_x, t.test_y, t.n_classes, config=config, seed=t.seed)
+                 for t in tasks]
+        together = FS.fewshot_frozen_many(tasks, config=dataclasses.replace(config, fit_group=4))
+        for a, b in zip(alone, together):
+            assert np.array_equal(a.predictions, b.predictions) and a.accuracy == b.accuracy
+            assert (a.steps, a.used_validation, a.n_train) == (b.steps, b.used_validation, b.n_train)
+    with pytest.raises(ValueError, match="fit_group"):
+        FS.FewShotConfig(fit_group=0)
+
+
+def test_minibatch_indices_are_todays_cpu_stream_and_full_batches_skip_the_gather():
+    def reference(n, b, steps, gen):  # the draws before indices moved to the generator's device
+        perm, pos = torch.randperm(n, generator=gen), 0
+        for _ in range(steps):
+            if pos + b > n:
+                perm, pos = torch.randperm(n, generator=gen), 0
+            yield perm[pos: pos + b]
+            pos += b
+
+    got = list(FS._batches(23, 5, 12, FS._generator(3, torch.device("cpu"))))
+    want = list(reference(23, 5, 12, torch.Generator().manual_seed(3)))
+    assert all(torch.equal(a, b) and a.device.type == "cpu" for a, b in zip(got, want)) and len(got) == 12
+    assert list(FS._batches(4, 8, 3, torch.Generator())) == [None] * 3
+    assert list(FS._batches(4, None, 2, torch.Generator())) == [None] * 2
+
+
+def test_the_fit_key_names_what_the_fit_depends_on():
+    t = _hard_tasks((5,), 1)[0]
+    key = FS.frozen_fit_key(t, BATCHED)
+    assert key == FS.frozen_fit_key(dataclasses.replace(t), dataclasses.replace(BATCHED, pooling="mean", encoder_steps=3))
+    changed = [dataclasses.replace(t, seed=t.seed + 1), dataclasses.replace(t, train_x=t.train_x + 1e-3),
+               dataclasses.replace(t, test_y=t.test_y[::-1].copy())]
+    assert all(FS.frozen_fit_key(u, BATCHED) != key for u in changed)
+    assert FS.frozen_fit_key(t, dataclasses.replace(BATCHED, lr=1e-3)) != key

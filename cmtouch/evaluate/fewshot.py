@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-from collections.abc import Callable
+import hashlib
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -33,6 +34,9 @@ from torch import nn
 from cmtouch.evaluate.features import POOLINGS, extract_features, pool
 from cmtouch.models.init import paper_init_
 from cmtouch.models.runtime import configure_cpu
+
+#: Fits trained together by default (``FewShotConfig.fit_group``), measured by ``benchmarks/fewshot_batching.py``.
+FIT_GROUP = 9
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,6 +61,11 @@ class FewShotConfig:
       num_threads: CPU threads for torch (``torch.set_num_threads``, process-wide);
         0 leaves torch's setting. On a busy 2-core machine one thread avoids the
         oversubscription stalls that made two threads ~20× slower here.
+      fit_group: most frozen-feature MLP fits of one shape trained together by
+        ``fewshot_frozen_many`` (stacked weights, ``torch.bmm``, one Adam);
+        1 fits them one by one. Each fit ends with its separate fit's weights
+        within float tolerance (tested); the size is the one
+        ``benchmarks/fewshot_batching.py`` measured fastest.
     """
 
     hidden: tuple[int, ...] = (256, 256)
@@ -74,6 +83,7 @@ class FewShotConfig:
     eval_batch_size: int = 512
     device: str = "cpu"
     num_threads: int = 0
+    fit_group: int = FIT_GROUP
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.encoder_steps < 1:
@@ -88,6 +98,8 @@ class FewShotConfig:
             raise ValueError("eval_every and patience must be >= 1")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.fit_group < 1:
+            raise ValueError(f"fit_group must be >= 1 (1 = one fit at a time), got {self.fit_group}")
         if self.num_threads < 0:
             raise ValueError(f"num_threads must be >= 0 (0 = torch's setting), got {self.num_threads}")
         if self.pooling not in (*POOLINGS, "auto"):
@@ -197,18 +209,27 @@ def validation_split(y: np.ndarray, val_fraction: float, rng: np.random.Generato
     return np.sort(np.concatenate(train_idx)), np.sort(np.concatenate(val_idx))
 
 
-def _batches(n: int, batch_size: int | None, steps: int, gen: torch.Generator):
-    """Yields index tensors: the full range, or reshuffled minibatches."""
+def _generator(seed: int, device: torch.device) -> torch.Generator:
+    """The minibatch generator of a fit, on the fit's device (on the CPU: today's stream exactly)."""
+    return torch.Generator(device=device).manual_seed(seed)
+
+
+def _batches(n: int, batch_size: int | None, steps: int, gen: torch.Generator) -> Iterator[torch.Tensor | None]:
+    """Yields ``None`` (the full range: no gather needed) or reshuffled minibatch indices.
+
+    The indices are drawn on the generator's device, so a fit on a GPU gathers
+    without a host copy each step; on the CPU the draws are the same stream as
+    a CPU ``torch.randperm`` with that generator.
+    """
     if batch_size is None or batch_size >= n:
-        full = torch.arange(n)
         for _ in range(steps):
-            yield full
+            yield None
         return
-    perm = torch.randperm(n, generator=gen)
+    perm = torch.randperm(n, generator=gen, device=gen.device)
     pos = 0
     for _ in range(steps):
         if pos + batch_size > n:
-            perm = torch.randperm(n, generator=gen)
+            perm = torch.randperm(n, generator=gen, device=gen.device)
             pos = 0
         yield perm[pos : pos + batch_size]
         pos += batch_size
@@ -248,7 +269,7 @@ def _fit(
     model.train()
     for step, idx in enumerate(_batches(x.shape[0], batch_size, steps, gen), start=1):
         opt.zero_grad(set_to_none=True)
-        loss = loss_fn(model(x[idx]), y[idx])
+        loss = loss_fn(model(x), y) if idx is None else loss_fn(model(x[idx]), y[idx])
         loss.backward()
         opt.step()
         if val is not None and (step % eval_every == 0 or step == steps):
@@ -299,23 +320,35 @@ def _run(
     common = dict(lr=config.lr, eval_every=config.eval_every, patience=config.patience, eval_batch=config.eval_batch_size)
     if carve is None:
         model = fresh()
-        gen = torch.Generator().manual_seed(seed)
+        gen = _generator(seed, dev)
         used = _fit(model, xt, yt, steps=steps, batch_size=batch_size, gen=gen, val=None, **common)
         n_train = train_y.size
     else:
         tr, va = (torch.as_tensor(i, device=dev) for i in carve)
         model = fresh()
-        gen = torch.Generator().manual_seed(seed)
+        gen = _generator(seed, dev)
         used = _fit(model, xt[tr], yt[tr], steps=steps, batch_size=batch_size, gen=gen, val=(xt[va], yt[va]), **common)
         n_train = int(tr.numel())
         if config.refit:
             model = fresh()
-            gen = torch.Generator().manual_seed(seed)
+            gen = _generator(seed, dev)
             _fit(model, xt, yt, steps=used, batch_size=batch_size, gen=gen, val=None, **common)
             n_train = train_y.size
     preds = _predict_logits(model, xs, config.eval_batch_size).argmax(dim=1).cpu().numpy()
     acc = float(np.mean(preds == test_y))
     return FewShotResult(acc, preds, int(used), carve is not None, int(n_train))
+
+
+def _check_frozen(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray, n_classes: int) -> None:
+    _check_xy(train_x, train_y, n_classes, "few-shot train")
+    _check_xy(test_x, test_y, n_classes, "few-shot test")
+    if train_x.ndim != 2 or test_x.ndim != 2 or train_x.shape[1] != test_x.shape[1]:
+        raise ValueError(f"features must be [N, F] with equal F, got {train_x.shape} and {test_x.shape}")
+
+
+def _frozen_model(x: torch.Tensor, n_classes: int, config: FewShotConfig) -> nn.Sequential:
+    """The frozen-feature classifier: standardisation fitted on ``x``, then the MLP (init from the global RNG)."""
+    return nn.Sequential(Standardize.fit(x, config.standardize), mlp_classifier(x.shape[1], n_classes, config.hidden))
 
 
 def fewshot_frozen(
@@ -344,15 +377,269 @@ def fewshot_frozen(
     """
     train_x, test_x = np.asarray(train_x), np.asarray(test_x)
     train_y, test_y = np.asarray(train_y, dtype=np.int64), np.asarray(test_y, dtype=np.int64)
-    _check_xy(train_x, train_y, n_classes, "few-shot train")
-    _check_xy(test_x, test_y, n_classes, "few-shot test")
-    if train_x.ndim != 2 or test_x.ndim != 2 or train_x.shape[1] != test_x.shape[1]:
-        raise ValueError(f"features must be [N, F] with equal F, got {train_x.shape} and {test_x.shape}")
+    _check_frozen(train_x, train_y, test_x, test_y, n_classes)
 
     def build(x: torch.Tensor) -> nn.Module:
-        return nn.Sequential(Standardize.fit(x, config.standardize), mlp_classifier(x.shape[1], n_classes, config.hidden))
+        return _frozen_model(x, n_classes, config)
 
     return _run(build, train_x, train_y, test_x, test_y, steps=config.steps, batch_size=config.batch_size, config=config, seed=seed)
+
+
+# ----------------------------------------------------------------------------- many frozen-feature fits at once
+
+
+@dataclasses.dataclass(frozen=True)
+class FrozenTask:
+    """The inputs of one ``fewshot_frozen`` call (see there), for ``fewshot_frozen_many``."""
+
+    train_x: np.ndarray
+    train_y: np.ndarray
+    test_x: np.ndarray
+    test_y: np.ndarray
+    n_classes: int
+    seed: int = 0
+
+
+#: ``FewShotConfig`` fields a frozen-feature fit never reads (the features carry their pooling).
+_UNUSED_BY_FROZEN_FITS = frozenset({"pooling", "encoder_steps", "encoder_batch_size"})
+
+
+def frozen_fit_key(task: FrozenTask, config: FewShotConfig) -> str:
+    """A digest of everything a ``fewshot_frozen`` fit's outcome depends on.
+
+    The features and labels (values, shapes, dtypes), the class count, the
+    seed and every recipe field the fit reads; two fits with one key do the
+    same arithmetic, so one's outcome stands for the other's (the compute
+    curve reuses the within experiment's cells by it).
+    """
+    h = hashlib.sha256(b"cmtouch frozen-feature mlp fit v1\0")
+    for a in (task.train_x, task.train_y, task.test_x, task.test_y):
+        arr = np.ascontiguousarray(a)
+        h.update(f"{arr.dtype.str}{arr.shape}\0".encode())
+        h.update(arr.tobytes())
+    recipe = {f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.name not in _UNUSED_BY_FROZEN_FITS}
+    h.update(repr((int(task.n_classes), int(task.seed), sorted(recipe.items()))).encode())
+    return h.hexdigest()
+
+
+@dataclasses.dataclass
+class _Job:
+    """One fit of ``_fit``'s contract: a fresh model, its data, its step budget, its generator and validation."""
+
+    model: nn.Sequential
+    x: torch.Tensor
+    y: torch.Tensor
+    steps: int
+    gen: torch.Generator
+    val: tuple[torch.Tensor, torch.Tensor] | None
+    used: int = 0
+
+
+def fewshot_frozen_many(tasks: Sequence[FrozenTask], *, config: FewShotConfig = FewShotConfig()) -> list[FewShotResult]:
+    """``fewshot_frozen`` of every task, fits of one shape trained ``config.fit_group`` at a time.
+
+    Many small fits (feature sets × shots × seeds) leave a CPU mostly idle on
+    per-step overhead; stacking up to ``fit_group`` of them into one ``bmm``
+    under one Adam does the same arithmetic per model in fewer, larger calls.
+    Each fit keeps its own init, minibatch stream, validation carve, early
+    stopping and refit, so its result equals ``fewshot_frozen`` of that task
+    within float tolerance (tested); ``fit_group = 1`` is ``fewshot_frozen``
+    exactly.
+
+    Returns:
+      One ``FewShotResult`` per task, in order.
+    """
+    if config.fit_group <= 1 or len(tasks) <= 1:
+        return [fewshot_frozen(t.train_x, t.train_y, t.test_x, t.test_y, t.n_classes, config=config, seed=t.seed)
+                for t in tasks]
+    configure_cpu(config.num_threads)
+    dev = torch.device(config.device)
+    prepared = [_prepare(t, config, dev) for t in tasks]
+    fit_kw = dict(batch_size=config.batch_size, lr=config.lr, eval_every=config.eval_every, patience=config.patience,
+                  eval_batch=config.eval_batch_size, group=config.fit_group)
+    # Phase 1: the validation fits (they choose the step counts); phase 2: every final fit.
+    val_jobs = {i: _Job(p.fresh(), p.x[p.tr], p.y[p.tr], config.steps, _generator(p.seed, dev), (p.x[p.va], p.y[p.va]))
+                for i, p in enumerate(prepared) if p.tr is not None}
+    _fit_many(list(val_jobs.values()), **fit_kw)
+    final: dict[int, _Job] = {}
+    for i, p in enumerate(prepared):
+        if i not in val_jobs:
+            final[i] = _Job(p.fresh(), p.x, p.y, config.steps, _generator(p.seed, dev), None)
+        elif config.refit:
+            final[i] = _Job(p.fresh(), p.x, p.y, val_jobs[i].used, _generator(p.seed, dev), None)
+    _fit_many(list(final.values()), **fit_kw)
+    out = []
+    for i, (t, p) in enumerate(zip(tasks, prepared)):
+        model = final[i].model if i in final else val_jobs[i].model
+        used = val_jobs[i].used if i in val_jobs else final[i].used
+        n_train = int(p.tr.numel()) if i in val_jobs and i not in final else int(t.train_y.size)
+        preds = _predict_logits(model, p.xs, config.eval_batch_size).argmax(dim=1).cpu().numpy()
+        out.append(FewShotResult(float(np.mean(preds == np.asarray(t.test_y))), preds, int(used), i in val_jobs, n_train))
+    return out
+
+
+@dataclasses.dataclass
+class _Prepared:
+    """One task's tensors on the device, its validation carve and its seeded model factory."""
+
+    x: torch.Tensor
+    y: torch.Tensor
+    xs: torch.Tensor
+    tr: torch.Tensor | None
+    va: torch.Tensor | None
+    seed: int
+    fresh: Callable[[], nn.Sequential]
+
+
+def _prepare(task: FrozenTask, config: FewShotConfig, dev: torch.device) -> _Prepared:
+    """What ``_run`` builds for a ``fewshot_frozen`` call, in the same order with the same seeds."""
+    train_x, test_x = np.asarray(task.train_x), np.asarray(task.test_x)
+    train_y, test_y = np.asarray(task.train_y, dtype=np.int64), np.asarray(task.test_y, dtype=np.int64)
+    _check_frozen(train_x, train_y, test_x, test_y, task.n_classes)
+    xt = torch.as_tensor(np.ascontiguousarray(train_x), dtype=torch.float32, device=dev)
+    yt = torch.as_tensor(train_y, dtype=torch.long, device=dev)
+    xs = torch.as_tensor(np.ascontiguousarray(test_x), dtype=torch.float32, device=dev)
+    seed = task.seed
+    carve = validation_split(train_y, config.val_fraction, np.random.default_rng(seed)) if config.val_fraction > 0 else None
+    tr, va = (torch.as_tensor(i, device=dev) for i in carve) if carve is not None else (None, None)
+
+    def fresh() -> nn.Sequential:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            return _frozen_model(xt, task.n_classes, config).to(dev)
+
+    return _Prepared(xt, yt, xs, tr, va, seed, fresh)
+
+
+def _fit_many(jobs: list[_Job], *, batch_size: int | None, lr: float, eval_every: int, patience: int, eval_batch: int,
+              group: int) -> None:
+    """Runs every job (``job.used`` and the job's model set as ``_fit`` would), ``group`` alike at a time.
+
+    Jobs are alike when their models have the same layer shapes and their
+    minibatches the same size; a group of one is ``_fit`` itself.
+    """
+    common = dict(lr=lr, eval_every=eval_every, patience=patience, eval_batch=eval_batch)
+    by_shape: dict[tuple, list[_Job]] = {}
+    for job in jobs:
+        n = int(job.x.shape[0])
+        eff = n if batch_size is None or batch_size >= n else batch_size
+        shapes = tuple(tuple(p.shape) for p in job.model.parameters())
+        by_shape.setdefault((eff, shapes), []).append(job)
+    for alike in by_shape.values():
+        alike.sort(key=lambda j: j.steps)  # members that stop together leave the group together
+        n_groups = -(-len(alike) // group)
+        for chunk in np.array_split(np.arange(len(alike)), n_groups):
+            members = [alike[i] for i in chunk]
+            if len(members) == 1:
+                j = members[0]
+                j.used = _fit(j.model, j.x, j.y, steps=j.steps, batch_size=batch_size, gen=j.gen, val=j.val, **common)
+            else:
+                _fit_group(members, batch_size=batch_size, **common)
+
+
+def _mlp_layers(model: nn.Sequential) -> tuple[Standardize, list[nn.Linear]]:
+    """The standardisation and the linear layers of a ``fewshot_frozen`` model (ReLU between the linears)."""
+    norm, mlp = model[0], model[1]
+    assert isinstance(norm, Standardize) and isinstance(mlp, nn.Sequential)
+    return norm, [m for m in mlp if isinstance(m, nn.Linear)]
+
+
+def _fit_group(jobs: list[_Job], *, batch_size: int | None, lr: float, eval_every: int, patience: int,
+               eval_batch: int) -> None:
+    """``_fit`` of each job, all trained at once: stacked weights, ``baddbmm``, one Adam.
+
+    Adam is elementwise and the summed loss gives each model its own
+    gradient, so a member's update depends on nothing but its own data. Each
+    member draws its minibatches from its own generator exactly as ``_fit``;
+    its validation losses are computed on its own module, as ``_fit`` does;
+    when it reaches its step count or its patience, its weights (or its best
+    state) are written back to its module and it leaves the stack, its Adam
+    state carried over for the others.
+    """
+    loss_fn = nn.CrossEntropyLoss()
+    dev = jobs[0].x.device
+    layers = [_mlp_layers(j.model) for j in jobs]
+    n_max = max(int(j.x.shape[0]) for j in jobs)
+    xpad = torch.zeros(len(jobs), n_max, jobs[0].x.shape[1], device=dev)
+    ypad = torch.zeros(len(jobs), n_max, dtype=torch.long, device=dev)
+    with torch.no_grad():
+        for m, (j, (norm, _)) in enumerate(zip(jobs, layers)):
+            xpad[m, : j.x.shape[0]] = norm(j.x)  # elementwise: equal to standardising each gathered minibatch
+            ypad[m, : j.y.shape[0]] = j.y
+    params = []
+    for li in range(len(layers[0][1])):
+        params.append(nn.Parameter(torch.stack([lin[li].weight.detach() for _, lin in layers])))
+        params.append(nn.Parameter(torch.stack([lin[li].bias.detach() for _, lin in layers]).unsqueeze(1)))
+    opt = torch.optim.Adam(params, lr=lr)
+    batches = [_batches(int(j.x.shape[0]), batch_size, j.steps, j.gen) for j in jobs]
+    full = [torch.arange(int(j.x.shape[0]), device=dev) for j in jobs]
+    track = [dict(best_loss=float("inf"), best_step=j.steps, best_state=None, bad=0) for j in jobs]
+    active = list(range(len(jobs)))
+    step = 0
+    while active:
+        step += 1
+        idx = [next(batches[m]) for m in active]
+        if all(i is None for i in idx) and len({int(jobs[m].x.shape[0]) for m in active}) == 1:
+            xb, yb = xpad[:, : jobs[active[0]].x.shape[0]], ypad[:, : jobs[active[0]].x.shape[0]]
+        else:
+            rows = torch.stack([full[m] if i is None else i for m, i in zip(active, idx)])
+            pick = torch.arange(len(active), device=dev).unsqueeze(1)
+            xb, yb = xpad[pick, rows], ypad[pick, rows]
+        opt.zero_grad(set_to_none=True)
+        h = xb
+        for li in range(0, len(params), 2):
+            h = torch.baddbmm(params[li + 1], h, params[li].transpose(1, 2))
+            if li + 2 < len(params):
+                h = torch.relu(h)
+        per_model = nn.functional.cross_entropy(h.flatten(0, 1), yb.flatten(), reduction="none").view(yb.shape)
+        per_model.mean(dim=1).sum().backward()
+        opt.step()
+        done = []
+        for pos, m in enumerate(active):
+            job, t = jobs[m], track[m]
+            stop = step == job.steps
+            if job.val is not None and (step % eval_every == 0 or step == job.steps):
+                _write_back(layers[m][1], params, pos)
+                vloss = float(loss_fn(_predict_logits(job.model, job.val[0], eval_batch), job.val[1]))
+                if vloss < t["best_loss"] - 1e-6:
+                    t.update(best_loss=vloss, best_step=step, bad=0, best_state=copy.deepcopy(job.model.state_dict()))
+                else:
+                    t["bad"] += 1
+                    stop = stop or t["bad"] >= patience
+            if stop:
+                done.append(pos)
+                if job.val is not None and t["best_state"] is not None:
+                    job.model.load_state_dict(t["best_state"])
+                    job.used = int(t["best_step"])
+                else:
+                    _write_back(layers[m][1], params, pos)
+                    job.used = job.steps
+        if done:
+            keep = [pos for pos in range(len(active)) if pos not in done]
+            active = [active[pos] for pos in keep]
+            if active:
+                sel = torch.as_tensor(keep, device=dev)
+                params, opt = _select(params, opt, sel, lr)
+                xpad, ypad = xpad[sel], ypad[sel]
+
+
+@torch.no_grad()
+def _write_back(linears: list[nn.Linear], params: list[torch.Tensor], pos: int) -> None:
+    """Copies stack member ``pos``'s weights into its own module's linear layers."""
+    for li, lin in enumerate(linears):
+        lin.weight.copy_(params[2 * li][pos])
+        lin.bias.copy_(params[2 * li + 1][pos, 0])
+
+
+def _select(params: list[torch.Tensor], opt: torch.optim.Adam, sel: torch.Tensor,
+            lr: float) -> tuple[list[torch.Tensor], torch.optim.Adam]:
+    """The stack's members ``sel`` as new parameters under a new Adam that carries their moments and step."""
+    kept = [nn.Parameter(p.detach()[sel].clone()) for p in params]
+    new = torch.optim.Adam(kept, lr=lr)
+    for old_p, p in zip(params, kept):
+        new.state[p] = {k: (v[sel].clone() if k in ("exp_avg", "exp_avg_sq") else v.clone())
+                        for k, v in opt.state[old_p].items()}
+    return kept, new
 
 
 def fewshot_encoder(
