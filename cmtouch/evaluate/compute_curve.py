@@ -7,7 +7,9 @@ log-spaced steps up to the preset's budget) are evaluated like the within
 experiment (same subsets, classifier seeds and recipe, the headline episode
 feature, the same input rule: the target pool's training statistics), on
 every pretraining seed. Checkpoints with identical encoder weights (step 0 of
-every objective of a seed) are extracted and classified once. Raw features
+every objective of a seed) are extracted and classified once, the MLP fits of
+one dataset and seed run together (``fewshot_frozen_many``), and cells the
+within experiment already fitted identically are read from its results. Raw features
 and scratch, from the within experiment, are the reference lines. Each point
 carries its pretraining compute (touch steps and its share of the paper's).
 The figure and CSV land under ``figures/<preset>/``.
@@ -43,9 +45,16 @@ def curve_results(
     config: FewShotConfig = FewShotConfig(),
     cache: Path,
     root_seed: int = 0,
+    within: Path | None = None,
     progress: bool = False,
 ) -> pd.DataFrame:
     """Within-experiment accuracy of every kept checkpoint.
+
+    Args:
+      within: the within experiment's results CSV; its MLP cells (per-episode
+        sidecar, ``experiments.known_cells``) that are identical to a curve
+        cell (same features, subset, seed and recipe: one fit key) are taken
+        from it instead of refitted, with the same outcome. None: fit every cell.
 
     Returns:
       Tidy results (``RESULT_COLUMNS``) with ``pretrain_step``, ``pretrain_seed``
@@ -56,6 +65,7 @@ def curve_results(
 
     from cmtouch.train import list_checkpoints
 
+    known = ex.known_cells(ex.episodes_path(within)) if within is not None else None
     frames = []
     bar = tqdm(total=len(datasets) * len(pretrain_seeds) * len(objectives), desc="compute curve (runs)",
                disable=not progress)
@@ -64,7 +74,9 @@ def curve_results(
         assert pool.inputs is not None
         stats = target_statistics(train_inputs(pool))
         for seed in pretrain_seeds:
-            done: dict[str, pd.DataFrame] = {}
+            # Every distinct encoder of this (dataset, seed) is one method of one within run, so its fits batch.
+            features: dict[str, ex.Method] = {}
+            points: list[tuple[str, int, int, str]] = []  # (objective, step, touch steps, weights digest)
             for obj in objectives:
                 kept = list_checkpoints(run_dir(checkpoints, obj, ds, "all", seed))
                 if not kept:
@@ -73,13 +85,15 @@ def curve_results(
                     enc = load_source_encoder(path)
                     module = enc.frozen(stats)
                     key = weights_digest(module)
-                    if key not in done:
+                    if key not in features:
                         feats = cached_feature_set(module, pool.inputs, cache, source=path, device=config.device)
-                        done[key] = ex.run_within(pool, {"m": ex.FrozenFeatures(feats[config.pooling])}, shots=shots,
-                                                  seeds=seeds, config=config, root_seed=root_seed)
-                    frames.append(done[key].assign(method=obj, pretrain_step=step, pretrain_seed=seed,
-                                                   pretrain_touch_steps=enc.touch_steps))
+                        features[key] = ex.FrozenFeatures(feats[config.pooling])
+                    points.append((obj, step, enc.touch_steps, key))
                 bar.update(1)
+            res = ex.run_within(pool, features, shots=shots, seeds=seeds, config=config, root_seed=root_seed, known=known)
+            by_key = dict(tuple(res.groupby("method", sort=False)))
+            frames += [by_key[key].assign(method=obj, pretrain_step=step, pretrain_seed=seed, pretrain_touch_steps=touch)
+                       for obj, step, touch, key in points]
     bar.close()
     curve = pd.concat(frames, ignore_index=True)
     return curve.assign(paper_compute_share=curve["pretrain_touch_steps"] / PAPER_TOUCH_STEPS)

@@ -48,7 +48,14 @@ from torch import nn
 from cmtouch.data import splits
 from cmtouch.data.objects import OBJECT_SETS, YCB_NAMES
 from cmtouch.data.splits import SHOTS
-from cmtouch.evaluate.fewshot import FewShotConfig, fewshot_encoder, fewshot_frozen
+from cmtouch.evaluate.fewshot import (
+    FewShotConfig,
+    FrozenTask,
+    fewshot_encoder,
+    fewshot_frozen,
+    fewshot_frozen_many,
+    frozen_fit_key,
+)
 from cmtouch.evaluate.probes import knn, linear_probe
 from cmtouch.files import atomic_write_bytes
 from cmtouch.seeding import derive_seed
@@ -169,7 +176,7 @@ def _run_one(
     config: FewShotConfig,
     seed: int,
 ) -> tuple[float, np.ndarray, int, int]:
-    """Trains ``method`` on ``train_rows`` of ``task`` and scores it on the task's test rows.
+    """Trains ``method`` on ``train_rows`` of ``task`` and scores it on the task's test rows (one fit alone).
 
     Returns:
       (accuracy, predicted dense labels of the test rows, training steps, training episodes).
@@ -276,9 +283,14 @@ def run_task(
     object_name: str = "",
     confusions: dict[tuple[str, str, int], np.ndarray] | None = None,
     episodes: list[dict] | None = None,
+    known: Mapping[str, CellOutcome] | None = None,
     progress: bool = False,
 ) -> pd.DataFrame:
     """One few-shot task: classes = distinct ``labels[rows]``; every method × shot × seed.
+
+    The frozen-feature MLP fits of every cell run together
+    (``fewshot_frozen_many``: equal to separate fits); probes, kNN and
+    encoder fits one by one.
 
     Args:
       experiment: experiment name (a results column).
@@ -297,7 +309,11 @@ def run_task(
         (rows true, columns predicted) summed over seeds is accumulated here.
       episodes: if given, one record per result row is appended: its key
         columns, the pool rows of the test episodes and whether each was
-        classified correctly (``write_episodes`` stores them beside the CSV).
+        classified correctly (``write_episodes`` stores them beside the CSV);
+        an MLP cell's record carries its fit key (``frozen_fit_key``).
+      known: fit key → outcome of MLP cells already computed (``known_cells``
+        of earlier results); a cell with such a key is taken from there, not
+        refitted. Not used when ``confusions`` are asked for (they need predictions).
       progress: show a tqdm bar.
 
     Returns:
@@ -321,10 +337,10 @@ def run_task(
         raise ValueError("no methods to evaluate")
     base = dict(experiment=experiment, source=source, target=target, object=object_name, n_classes=task.classes.size,
                 n_test=task.test_rows.size, pretrain_seed=0)
-    records: list[dict] = []
     bar = tqdm(total=len(seed_list) * len(shots) * len(ms), desc=f"{experiment} {target} {object_name}".strip(),
                disable=not progress)
     feasible = [k for k in shots if k <= min_count]
+    cells: list[_Cell] = []
     for seed in seed_list:
         # cmtouch.data.splits draws the nested, class-balanced subsets from the train rows only.
         subsets = (
@@ -335,33 +351,92 @@ def run_task(
         for k in shots:
             if k > min_count:
                 note = f"n/a: fewer than {k} train episodes per class (min {min_count})"
-                records += [dict(base, method=name, shot=k, seed=seed, accuracy=np.nan, n_train=0, steps=0, note=note,
-                                 pretrain_touch_steps=m.pretrain_touch_steps) for name, m in ms.items()]
-                bar.update(len(ms))
+                cells.append(_Cell(dict(base, shot=k, seed=seed), None, 0, note))
                 continue
             # The seed and shot count enter as names (hashed text), as they always have.
             init_seed = derive_seed(root_seed, "init", target, object_name, str(seed), str(k))
-            records += _score_methods(ms, pool, task, subsets[k], config, init_seed, dict(base, shot=k, seed=seed),
-                                      confusions, episodes)
-            bar.update(len(ms))
+            cells.append(_Cell(dict(base, shot=k, seed=seed), subsets[k], init_seed))
+    records = _score_cells(ms, pool, task, cells, config, confusions, episodes, None if confusions is not None else known,
+                           bar)
     bar.close()
     return pd.DataFrame.from_records(records, columns=list(RESULT_COLUMNS))
 
 
-def _score_methods(methods: Mapping[str, FrozenFeatures | TrainedEncoder], pool: EpisodePool, task: _TaskRows,
-                   train_rows: np.ndarray, config: FewShotConfig, init_seed: int, row: dict,
-                   confusions: dict | None, episodes: list[dict] | None) -> list[dict]:
-    """Every method on one (seed, shot) subset: one result record each; outcomes and confusions accumulated."""
-    out = []
-    for name, method in methods.items():
-        acc, preds, steps, n_train = _run_one(name, method, pool, task, train_rows, config, init_seed)
-        out.append(dict(row, method=name, accuracy=acc, n_train=n_train, steps=steps, note="",
-                        pretrain_touch_steps=method.pretrain_touch_steps))
-        if episodes is not None:
-            episodes.append(dict({k: row[k] for k in ("experiment", "source", "target", "object", "shot", "seed")},
-                                 method=name, rows=task.test_rows, correct=np.asarray(preds) == task.y_test))
-        if confusions is not None:
-            _add_confusion(confusions, (name, row["object"], row["shot"]), task.y_test, preds, task.classes.size)
+@dataclasses.dataclass(frozen=True)
+class _Cell:
+    """One (seed, shot) of a task: its result-row fields, its training rows (None: infeasible) and init seed."""
+
+    row: dict
+    train_rows: np.ndarray | None
+    init_seed: int
+    note: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class CellOutcome:
+    """What a result row keeps of one fit: accuracy, steps, training episodes, and each test episode's correctness."""
+
+    accuracy: float
+    steps: int
+    n_train: int
+    correct: np.ndarray
+
+
+def _mlp_task(method: FrozenFeatures, pool: EpisodePool, task: _TaskRows, train_rows: np.ndarray,
+              seed: int, name: str) -> FrozenTask:
+    """The frozen-feature MLP fit of ``method`` on ``train_rows`` (scored on the task's test rows)."""
+    feats = np.asarray(method.features)
+    if feats.shape[0] != len(pool):
+        raise ValueError(f"method {name!r}: features have {feats.shape[0]} rows, pool {pool.name!r} has {len(pool)}")
+    y_train = _dense_labels(task.classes, task.labels[train_rows])
+    return FrozenTask(feats[train_rows], y_train, feats[task.test_rows], task.y_test, int(task.classes.size), seed)
+
+
+def _score_cells(methods: Mapping[str, FrozenFeatures | TrainedEncoder], pool: EpisodePool, task: _TaskRows,
+                 cells: Sequence[_Cell], config: FewShotConfig, confusions: dict | None, episodes: list[dict] | None,
+                 known: Mapping[str, CellOutcome] | None, bar) -> list[dict]:
+    """Every method on every cell: one result record each, in (cell, method) order.
+
+    The MLP fits not in ``known`` run through one ``fewshot_frozen_many``;
+    the rest one by one. Outcomes and confusions are accumulated in that order.
+    """
+    is_mlp = {name: isinstance(m, FrozenFeatures) and m.classifier == "mlp" for name, m in methods.items()}
+    mlp_tasks = {(i, name): _mlp_task(m, pool, task, c.train_rows, c.init_seed, name)
+                 for i, c in enumerate(cells) if c.train_rows is not None
+                 for name, m in methods.items() if is_mlp[name]}
+    keys = {cell: frozen_fit_key(t, config) for cell, t in mlp_tasks.items()}
+    todo = [cell for cell in mlp_tasks if known is None or keys[cell] not in known]
+    fitted = dict(zip(todo, fewshot_frozen_many([mlp_tasks[cell] for cell in todo], config=config)))
+    out: list[dict] = []
+    for i, c in enumerate(cells):
+        for name, method in methods.items():
+            if c.train_rows is None:
+                out.append(dict(c.row, method=name, accuracy=np.nan, n_train=0, steps=0, note=c.note,
+                                pretrain_touch_steps=method.pretrain_touch_steps))
+                continue
+            preds = None
+            if (i, name) in fitted:
+                r = fitted[(i, name)]
+                preds, outcome = r.predictions, CellOutcome(r.accuracy, r.steps, r.n_train, r.predictions == task.y_test)
+            elif (i, name) in mlp_tasks:
+                assert known is not None  # an MLP cell is left unfitted only when known holds its key
+                outcome = known[keys[(i, name)]]
+            else:
+                acc, preds, steps, n_train = _run_one(name, method, pool, task, c.train_rows, config, c.init_seed)
+                outcome = CellOutcome(acc, steps, n_train, np.asarray(preds) == task.y_test)
+            out.append(dict(c.row, method=name, accuracy=outcome.accuracy, n_train=outcome.n_train, steps=outcome.steps,
+                            note="", pretrain_touch_steps=method.pretrain_touch_steps))
+            if episodes is not None:
+                record = dict({k: c.row[k] for k in ("experiment", "source", "target", "object", "shot", "seed")},
+                              method=name, rows=task.test_rows, correct=outcome.correct, steps=outcome.steps,
+                              n_train=outcome.n_train)
+                if (i, name) in keys:
+                    record["cell"] = keys[(i, name)]
+                episodes.append(record)
+            if confusions is not None:
+                assert preds is not None  # known outcomes are not used when confusions are asked for
+                _add_confusion(confusions, (name, c.row["object"], c.row["shot"]), task.y_test, preds, task.classes.size)
+        bar.update(len(methods))
     return out
 
 
@@ -572,14 +647,19 @@ def write_episodes(records: Sequence[Mapping], path: str | os.PathLike[str]) -> 
     """Writes per-episode outcomes (``run_task(episodes=...)`` records with ``pretrain_seed``) as ``.npz``, atomically.
 
     Layout: one entry per result row (the ``EPISODE_KEYS`` columns; ``pretrain_seed``
-    ``NO_PRETRAIN`` where the method has none) and, flattened with ``offsets``,
-    the pool rows of its test episodes and whether each was classified correctly.
+    ``NO_PRETRAIN`` where the method has none; its ``steps``, ``n_train`` and,
+    for an MLP fit, its fit key ``cell``, "" otherwise) and, flattened with
+    ``offsets``, the pool rows of its test episodes and whether each was
+    classified correctly.
     """
     arrays: dict[str, np.ndarray] = {}
     for k in ("experiment", "source", "target", "object", "method"):
         arrays[k] = np.array([str(r[k]) for r in records], dtype=str)
     for k in ("shot", "seed"):
         arrays[k] = np.array([int(r[k]) for r in records], dtype=np.int64)
+    for k in ("steps", "n_train"):
+        arrays[k] = np.array([int(r.get(k, -1)) for r in records], dtype=np.int64)
+    arrays["cell"] = np.array([str(r.get("cell", "")) for r in records], dtype=str)
     ps = [r.get("pretrain_seed") for r in records]
     arrays["pretrain_seed"] = np.array([NO_PRETRAIN if v is None or pd.isna(v) else int(v) for v in ps], dtype=np.int64)
     sizes = [len(r["rows"]) for r in records]
@@ -627,3 +707,30 @@ def read_episodes(*paths: str | os.PathLike[str]) -> EpisodeOutcomes:
             key = tuple(str(cols[k][i]) for k in EPISODE_KEYS[:5]) + tuple(int(cols[k][i]) for k in EPISODE_KEYS[5:])
             out[key] = (cols["rows"][off[i]:off[i + 1]], cols["correct"][off[i]:off[i + 1]])  # type: ignore[index]
     return EpisodeOutcomes(out)
+
+
+def known_cells(*paths: str | os.PathLike[str]) -> dict[str, CellOutcome]:
+    """MLP fit key → outcome, from ``write_episodes`` files (``run_task(known=...)`` reuses them).
+
+    Missing paths and files written before they carried fit keys give nothing.
+
+    Raises:
+      ValueError: a file that is not a per-episode sidecar (naming it).
+    """
+    out: dict[str, CellOutcome] = {}
+    for p in paths:
+        if not Path(p).is_file():
+            continue
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                if "cell" not in z.files:
+                    continue
+                cols = {k: np.asarray(z[k]) for k in ("cell", "steps", "n_train", "offsets", "correct")}
+        except (KeyError, ValueError, OSError, EOFError) as e:
+            raise ValueError(f"{p}: not a per-episode outcomes file ({type(e).__name__}: {e})") from None
+        off = cols["offsets"]
+        for i, key in enumerate(cols["cell"].tolist()):
+            if key:
+                correct = cols["correct"][off[i]:off[i + 1]]
+                out[key] = CellOutcome(float(np.mean(correct)), int(cols["steps"][i]), int(cols["n_train"][i]), correct)
+    return out

@@ -537,6 +537,16 @@ def _fit_many(jobs: list[_Job], *, batch_size: int | None, lr: float, eval_every
                 _fit_group(members, batch_size=batch_size, **common)
 
 
+@dataclasses.dataclass
+class _Track:
+    """A group member's early-stopping record, as ``_fit`` keeps it."""
+
+    best_step: int
+    best_loss: float = float("inf")
+    best_state: dict[str, torch.Tensor] | None = None
+    bad: int = 0
+
+
 def _mlp_layers(model: nn.Sequential) -> tuple[Standardize, list[nn.Linear]]:
     """The standardisation and the linear layers of a ``fewshot_frozen`` model (ReLU between the linears)."""
     norm, mlp = model[0], model[1]
@@ -573,7 +583,7 @@ def _fit_group(jobs: list[_Job], *, batch_size: int | None, lr: float, eval_ever
     opt = torch.optim.Adam(params, lr=lr)
     batches = [_batches(int(j.x.shape[0]), batch_size, j.steps, j.gen) for j in jobs]
     full = [torch.arange(int(j.x.shape[0]), device=dev) for j in jobs]
-    track = [dict(best_loss=float("inf"), best_step=j.steps, best_state=None, bad=0) for j in jobs]
+    track = [_Track(best_step=j.steps) for j in jobs]
     active = list(range(len(jobs)))
     step = 0
     while active:
@@ -601,16 +611,17 @@ def _fit_group(jobs: list[_Job], *, batch_size: int | None, lr: float, eval_ever
             if job.val is not None and (step % eval_every == 0 or step == job.steps):
                 _write_back(layers[m][1], params, pos)
                 vloss = float(loss_fn(_predict_logits(job.model, job.val[0], eval_batch), job.val[1]))
-                if vloss < t["best_loss"] - 1e-6:
-                    t.update(best_loss=vloss, best_step=step, bad=0, best_state=copy.deepcopy(job.model.state_dict()))
+                if vloss < t.best_loss - 1e-6:
+                    t.best_loss, t.best_step, t.bad = vloss, step, 0
+                    t.best_state = copy.deepcopy(job.model.state_dict())
                 else:
-                    t["bad"] += 1
-                    stop = stop or t["bad"] >= patience
+                    t.bad += 1
+                    stop = stop or t.bad >= patience
             if stop:
                 done.append(pos)
-                if job.val is not None and t["best_state"] is not None:
-                    job.model.load_state_dict(t["best_state"])
-                    job.used = int(t["best_step"])
+                if job.val is not None and t.best_state is not None:
+                    job.model.load_state_dict(t.best_state)
+                    job.used = t.best_step
                 else:
                     _write_back(layers[m][1], params, pos)
                     job.used = job.steps
