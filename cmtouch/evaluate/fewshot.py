@@ -35,7 +35,11 @@ from cmtouch.evaluate.features import POOLINGS, extract_features, pool
 from cmtouch.models.init import paper_init_
 from cmtouch.models.runtime import configure_cpu
 
-#: Fits trained together by default (``FewShotConfig.fit_group``), measured by ``benchmarks/fewshot_batching.py``.
+#: Fits trained together by default (``FewShotConfig.fit_group``), on the 2-core AMD EPYC with one thread:
+#: the profile of issue 19 measured 1.43× separate fits at 9, 1.34× at 27, 0.91× at 81 (loaded machine);
+#: ``benchmarks/fewshot_batching.py`` measured 2.2× at 3, 2.3× at 9, 3.3× at 27 (wall clock, 27 fits of
+#: 30 steps, the process starved at load 8–14). Nine is well above separate fits in both, below the
+#: sizes where the first measurement turned slower.
 FIT_GROUP = 9
 
 
@@ -64,8 +68,7 @@ class FewShotConfig:
       fit_group: most frozen-feature MLP fits of one shape trained together by
         ``fewshot_frozen_many`` (stacked weights, ``torch.bmm``, one Adam);
         1 fits them one by one. Each fit ends with its separate fit's weights
-        within float tolerance (tested); the size is the one
-        ``benchmarks/fewshot_batching.py`` measured fastest.
+        within float tolerance (tested); ``FIT_GROUP`` says how the default was chosen.
     """
 
     hidden: tuple[int, ...] = (256, 256)
