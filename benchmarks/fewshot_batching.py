@@ -28,6 +28,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -36,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cmtouch.evaluate import fewshot as FS  # noqa: E402
 
-RECIPE = dict(steps=300, lr=1e-3, batch_size=64, patience=3, eval_every=50, num_threads=1)
+RECIPE: dict[str, Any] = dict(steps=300, lr=1e-3, batch_size=64, patience=3, eval_every=50, num_threads=1)
 
 
 def _features(c: int, dim: int, k: int, n_test: int, seed: int) -> FS.FrozenTask:
@@ -62,8 +63,8 @@ def group_ratios(sizes: list[int], models: int, steps: int, repeats: int) -> lis
     """Separate vs stacked seconds for ``models`` same-shape fits, per stack size."""
     config = FS.FewShotConfig(**RECIPE)
     tasks = [_features(48, 128, 5, 1, seed) for seed in range(models)]
-    kw = dict(batch_size=config.batch_size, lr=config.lr, eval_every=config.eval_every, patience=config.patience,
-              eval_batch=config.eval_batch_size)
+    kw: dict[str, Any] = dict(batch_size=config.batch_size, lr=config.lr, eval_every=config.eval_every,
+                              patience=config.patience, eval_batch=config.eval_batch_size)
     best: dict[int, float] = {}
     for _ in range(repeats):
         for g in [1, *sizes]:
@@ -97,8 +98,8 @@ def task_ratios(sizes: list[int], feature_sets: int, repeats: int, steps: int) -
                    for a, b in zip(results[1], results[g]))
         if not same:
             raise AssertionError(f"fit_group {g}: results differ from separate fits")
-    steps = sorted({r.steps for r in results[1]})
-    return [dict(kind="task", size=g, fits=len(tasks), steps=f"{steps[0]}-{steps[-1]}", seconds=round(best[g], 3),
+    used = sorted({r.steps for r in results[1]})
+    return [dict(kind="task", size=g, fits=len(tasks), steps=f"{used[0]}-{used[-1]}", seconds=round(best[g], 3),
                  ms_per_fit_step="", ratio=round(best[1] / best[g], 3)) for g in [1, *sizes]]
 
 

@@ -475,7 +475,10 @@ def fewshot_frozen_many(tasks: Sequence[FrozenTask], *, config: FewShotConfig = 
     for i, (t, p) in enumerate(zip(tasks, prepared)):
         model = final[i].model if i in final else val_jobs[i].model
         used = val_jobs[i].used if i in val_jobs else final[i].used
-        n_train = int(p.tr.numel()) if i in val_jobs and i not in final else int(t.train_y.size)
+        n_train = int(t.train_y.size)
+        if i in val_jobs and i not in final:  # no refit: the validation fit's training part
+            assert p.tr is not None
+            n_train = int(p.tr.numel())
         preds = _predict_logits(model, p.xs, config.eval_batch_size).argmax(dim=1).cpu().numpy()
         out.append(FewShotResult(float(np.mean(preds == np.asarray(t.test_y))), preds, int(used), i in val_jobs, n_train))
     return out
@@ -579,7 +582,7 @@ def _fit_group(jobs: list[_Job], *, batch_size: int | None, lr: float, eval_ever
         for m, (j, (norm, _)) in enumerate(zip(jobs, layers)):
             xpad[m, : j.x.shape[0]] = norm(j.x)  # elementwise: equal to standardising each gathered minibatch
             ypad[m, : j.y.shape[0]] = j.y
-    params = []
+    params: list[torch.Tensor] = []
     for li in range(len(layers[0][1])):
         params.append(nn.Parameter(torch.stack([lin[li].weight.detach() for _, lin in layers])))
         params.append(nn.Parameter(torch.stack([lin[li].bias.detach() for _, lin in layers]).unsqueeze(1)))
