@@ -38,8 +38,9 @@ from cmtouch.models.runtime import configure_cpu
 #: Fits trained together by default (``FewShotConfig.fit_group``), on the 2-core AMD EPYC with one thread:
 #: the profile of issue 19 measured 1.43× separate fits at 9, 1.34× at 27, 0.91× at 81 (loaded machine);
 #: ``benchmarks/fewshot_batching.py`` measured 2.2× at 3, 2.3× at 9, 3.3× at 27 (wall clock, 27 fits of
-#: 30 steps, the process starved at load 8–14). Nine is well above separate fits in both, below the
-#: sizes where the first measurement turned slower.
+#: 30 steps, the process starved at load 8–14); at load 0.04–0.8 (27 fits of 100 steps) 1.73× at 3, 1.51× at
+#: 9, 1.83× at 27, and on a within-like task (18 fits, early stopping, results equal) 1.47×, 1.63×, 1.70×.
+#: Nine is well above separate fits in every run, below the sizes where the first measurement turned slower.
 FIT_GROUP = 9
 
 
