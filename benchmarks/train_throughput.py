@@ -51,7 +51,7 @@ VARIANTS = ("baseline", "optimized", "bf16")
 class _Runner:
     """One variant's model, optimizer and batch stream; ``step()`` trains one step and returns its seconds."""
 
-    def __init__(self, objective: str, setting: str, variant: str, total_steps: int) -> None:
+    def __init__(self, objective: str, setting: str, variant: str, total_steps: int, device: str = "cpu") -> None:
         import torch
 
         from cmtouch.data.synthetic import synthetic_paired_episodes
@@ -63,36 +63,42 @@ class _Runner:
         naive = variant == "baseline"
         self.cfg = PretrainConfig(objective=objective, batch_size=B, seq_len=T, vision_steps=0 if K == T else K,
                                   channels_last=not naive, precision="bf16" if variant == "bf16" else "fp32",
-                                  prefetch=0 if naive else 2, device="cpu")
+                                  prefetch=0 if naive else 2, device=device)
         self.info = {"objective": objective, "setting": setting, "variant": variant, "B": B, "T": T, "K": K}
         source = EpisodeBatches(synthetic_paired_episodes(max(B, 8), T, seed=0), B, T, self.cfg.vision_steps, seed=0)
         torch.manual_seed(0)
-        self.model = CrossModalModel(self.cfg, Normalizer.from_arrays(source.touch))
+        self.device = torch.device(device)
+        self.model = CrossModalModel(self.cfg, Normalizer.from_arrays(source.touch)).to(self.device)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=self.cfg.learning_rate)
-        self.batches = prefetched(source, 1, total_steps, self.cfg.prefetch, pin=False)
-        self.autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=variant == "bf16")
+        self.batches = prefetched(source, 1, total_steps, self.cfg.prefetch, pin=self.device.type == "cuda")
+        self.autocast = torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=variant == "bf16")
         self.times: list[float] = []
         self.loss = float("nan")
 
     def step(self) -> float:
         t0 = time.perf_counter()
         step, hb = next(self.batches)  # waiting for the batch counts: data loading is part of the step
+        touch = hb.touch.to(self.device, non_blocking=True)  # as the trainer places a batch (v_steps stay on the host)
+        frames = hb.frames.to(self.device, non_blocking=True)
         with self.autocast:
-            loss = self.model(hb.touch, hb.v_steps, hb.frames, self.pair_generator(0, 0, step))
+            loss = self.model(touch, hb.v_steps, frames, self.pair_generator(0, 0, step))
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
-        self.loss = float(loss)
+        self.loss = float(loss)  # a sync: the step's time includes the device finishing it
         return time.perf_counter() - t0
 
     def result(self) -> dict:
         sec = statistics.median(self.times)
         B, T, K = self.info["B"], self.info["T"], self.info["K"]
         return {**self.info, "threads": self.torch.get_num_threads(), "sec_per_step": sec, "sequences_per_s": B / sec,
-                "touch_steps_per_s": B * T / sec, "frames_per_s": B * K / sec, "final_loss": self.loss}
+                "touch_steps_per_s": B * T / sec, "frames_per_s": B * K / sec, "final_loss": self.loss,
+                "device": str(self.device), "gpu_peak_mb": (self.torch.cuda.max_memory_allocated(self.device) / 2**20
+                                                            if self.device.type == "cuda" else None)}
 
 
-def _worker(objective: str, setting: str, variants: list[str], steps: int, warmup: int, threads: int) -> list[dict]:
+def _worker(objective: str, setting: str, variants: list[str], steps: int, warmup: int, threads: int,
+            device: str = "cpu") -> list[dict]:
     """Measures variants of one (objective, setting) in this process, interleaved step by step.
 
     Interleaving makes background load (other processes on the machine) hit
@@ -105,7 +111,7 @@ def _worker(objective: str, setting: str, variants: list[str], steps: int, warmu
 
     if threads > 0:
         torch.set_num_threads(threads)
-    runners = [_Runner(objective, setting, v, warmup + steps) for v in variants]
+    runners = [_Runner(objective, setting, v, warmup + steps, device) for v in variants]
     for i in range(warmup + steps):
         for r in runners:
             dt = r.step()
@@ -115,8 +121,10 @@ def _worker(objective: str, setting: str, variants: list[str], steps: int, warmu
     return [{**r.result(), "peak_rss_mb": peak, "peak_rss_shared": len(runners) > 1} for r in runners]
 
 
-def _run(objective: str, setting: str, variants: list[str], steps: int, warmup: int, threads: int) -> list[dict]:
-    cmd = [sys.executable, __file__, "--worker", objective, setting, ",".join(variants), str(steps), str(warmup), str(threads)]
+def _run(objective: str, setting: str, variants: list[str], steps: int, warmup: int, threads: int,
+         device: str = "cpu") -> list[dict]:
+    cmd = [sys.executable, __file__, "--worker", objective, setting, ",".join(variants), str(steps), str(warmup), str(threads),
+           device]
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     if out.returncode != 0:
@@ -134,11 +142,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=None, help="timed steps per measurement")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     p.add_argument("--json", type=Path, default=None, help="write all rows here")
-    p.add_argument("--worker", nargs=6, help=argparse.SUPPRESS)
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (the step is timed to the device finishing it)")
+    p.add_argument("--worker", nargs=7, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
-        o, s, v, n, w, th = args.worker
-        print(json.dumps(_worker(o, s, v.split(","), int(n), int(w), int(th))))
+        o, s, v, n, w, th, dev = args.worker
+        print(json.dumps(_worker(o, s, v.split(","), int(n), int(w), int(th), dev)))
         return 0
     settings = args.settings or (["small"] if args.quick else ["small", "small-allK", "paper", "paper-K20"])
     variants = args.variants or list(VARIANTS)
@@ -151,10 +160,10 @@ def main(argv: list[str] | None = None) -> int:
         for objective in args.objectives:
             # timing: all variants in one process, interleaved; full mode adds one process per
             # variant for a clean peak RSS
-            timed = _run(objective, setting, vs, steps, 1, args.threads)
+            timed = _run(objective, setting, vs, steps, 1, args.threads, args.device)
             if not args.quick and len(vs) > 1:
                 for r in timed:
-                    mem = _run(objective, setting, [r["variant"]], 1, 1, args.threads)[0]
+                    mem = _run(objective, setting, [r["variant"]], 1, 1, args.threads, args.device)[0]
                     r["peak_rss_mb"], r["peak_rss_shared"] = mem["peak_rss_mb"], False
             for r in timed:
                 rows.append(r)
