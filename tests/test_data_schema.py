@@ -7,7 +7,7 @@ import struct
 import numpy as np
 import pytest
 
-from cmtouch.data import schema
+from cmtouch.data import protobuf, schema
 from cmtouch.data.schema import CorruptRecordError, SchemaError
 
 example_pb2 = pytest.importorskip("tfrecord.example_pb2")
@@ -113,7 +113,7 @@ def test_decode_example_generic_values():
 
 
 def _varint(n):
-    return schema._encode_varint(n)
+    return protobuf._encode_varint(n)
 
 
 def _len_field(field, payload):

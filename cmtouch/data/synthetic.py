@@ -14,6 +14,8 @@ follows the project's episode contract.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from cmtouch.data import schema
@@ -93,3 +95,41 @@ def synthetic_paired_episodes(
             }
         )
     return episodes
+
+
+def random_episode(
+    seed: int = 0,
+    length: int = 8,
+    *,
+    object_id: int = 0,
+    orientation_id: int | None = None,
+    extras: bool = False,
+    episode_index: int | None = None,
+) -> dict[str, Any]:
+    """A random episode that satisfies the contract (for tests and examples).
+
+    Args:
+      seed: numpy seed; same seed → same episode.
+      length: T.
+      object_id: the class id.
+      orientation_id: the YCB pose id, or None (props: key absent).
+      extras: add ``spatial_touch_grid`` and ``contacts``.
+      episode_index: add ``episode_index`` when not None.
+
+    Returns:
+      The episode dict.
+    """
+    rng = np.random.default_rng(seed)
+    ep: dict[str, Any] = {schema.CAMERA: rng.integers(0, 256, (length, *schema.CAMERA_SHAPE), dtype=np.uint8)}
+    for key in schema.REQUIRED_ARRAYS + (schema.OPTIONAL_ARRAYS if extras else ()):
+        spec = schema.ARRAY_SPECS[key]
+        if spec.dtype == np.uint8:
+            ep[key] = rng.integers(0, 2, (length, spec.dim), dtype=np.uint8)
+        else:
+            ep[key] = rng.standard_normal((length, spec.dim)).astype(np.float32)
+    ep[schema.OBJECT_ID] = int(object_id)
+    if orientation_id is not None:
+        ep[schema.ORIENTATION_ID] = int(orientation_id)
+    if episode_index is not None:
+        ep[schema.EPISODE_INDEX] = int(episode_index)
+    return ep
