@@ -79,7 +79,7 @@ def test_a_directory_matches_itself(rerun: Path, capsys) -> None:
     # The CLI, on a copy: exit 0, every table named.
     assert verify.main(["--preset", "smoke", "--compare-only", str(rerun), "--reference-artifacts", str(rerun)]) == 0
     out = capsys.readouterr().out
-    assert "MISMATCH" not in out and "MATCH         tables/findings.csv: 7/7" in out
+    assert "MISMATCH" not in out and "MATCH         tables/findings.csv: 8/8" in out
 
 
 def test_a_cell_moved_beyond_its_ci_is_named(rerun: Path, capsys, tmp_path: Path) -> None:
@@ -105,10 +105,12 @@ def test_a_cell_moved_beyond_its_ci_is_named(rerun: Path, capsys, tmp_path: Path
 def test_one_seed_cells_use_the_floor(rerun: Path, tmp_path: Path) -> None:
     reference = tmp_path / "reference"
     shutil.copytree(rerun, reference)
-    cells = rerun / "tables" / "supplement_table1_cells.csv"     # one seed a cell: std 0
+    cells = rerun / "tables" / "supplement_table1_cells.csv"
+    row = {"block": "Props: set1 → set2", "method": "CM-CPC", "column": "1"}
     for d in (reference, rerun):   # test set size unknown (tables written before n_test): std and the floor decide
         _set_n_test(d / "tables" / "supplement_table1_cells.csv", 0)
-    row = {"block": "Props: set1 → set2", "method": "CM-CPC", "column": "1"}
+        _edit(d / "tables" / "supplement_table1_cells.csv", row, "std", 0.0)  # seeds that agree: no spread
+        _edit(d / "tables" / "supplement_table1_cells.csv", row, "mean", 100.0)
     _edit(cells, row, "mean", 100.0 - verify.CELL_FLOOR)
     assert _by_name(verify.compare_dirs(reference, rerun))["tables/supplement_table1_cells.csv"].ok
     _edit(cells, row, "mean", 100.0 - verify.CELL_FLOOR - 0.5)
@@ -151,12 +153,14 @@ def test_seed_counts_empty_cells_and_missing_rows(rerun: Path) -> None:
 
 def test_a_flipped_verdict_is_a_mismatch(rerun: Path, capsys) -> None:
     findings = rerun / "tables" / "findings.csv"
-    old = _edit(findings, {"claim": "C1"}, "verdict", "refuted")
-    assert old["verdict"] == "confirmed"
+    was = next(r for r in csv.DictReader(open(findings)) if r["claim"] == "C1")["verdict"]
+    flipped = "confirmed" if was == "refuted" else "refuted"
+    _edit(findings, {"claim": "C1"}, "verdict", flipped)
+    claims = sum(1 for _ in csv.DictReader(open(findings)))
     r = _by_name(verify.compare_dirs(SMOKE, rerun))["tables/findings.csv"]
-    assert r.mismatches == ["C1: confirmed → refuted"] and r.matched == 6
+    assert r.mismatches == [f"C1: {was} → {flipped}"] and r.matched == claims - 1
     assert verify.main(["--preset", "smoke", "--compare-only", str(rerun), "--reference-artifacts", str(rerun)]) == 1
-    assert "C1: confirmed → refuted" in capsys.readouterr().out
+    assert f"C1: {was} → {flipped}" in capsys.readouterr().out
 
 
 def test_contact_stats_tolerances(rerun: Path) -> None:
