@@ -487,8 +487,8 @@ def render_row(m: RenderMeasure) -> Row:
     row = Row(f"render, {m.case}", f"one 64×64 frame ({gl}, {m.offsamples}× MSAA)", m.env_ms, m.raw_ms, "ms/frame",
               "mujoco.Renderer alone, same model and state", higher_is_better=False)
     note = (f"the renderer itself is the cost ({gl}; llvmpipe when no GPU); offsamples = 0 measured "
-            f"{m.no_msaa_ms:.2f} ms ({m.env_ms / m.no_msaa_ms:.1f}× faster) but changes edge pixels: adopt it only "
-            f"with the render-setting check of issue 19")
+            f"{m.no_msaa_ms:.2f} ms ({m.env_ms / m.no_msaa_ms:.1f}× faster), edge pixels only: collections render "
+            f"that way since the render-setting study (docs/render_setting.md); this row keeps MuJoCo's default")
     return dataclasses.replace(row, note=note if row.ratio < TARGET else f"at the renderer's rate. {note}")
 
 
