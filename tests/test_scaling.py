@@ -204,9 +204,11 @@ def test_a_released_encoder_is_scored_like_any_frozen_encoder_without_pretrainin
 
     import cmtouch
     from cmtouch.evaluate.fewshot import FewShotConfig
-    from cmtouch.evaluate.run import canonical_method, released_encoder, run_experiment
+    from cmtouch.evaluate.run import canonical_method, released_encoder, released_methods, run_experiment
 
     assert canonical_method("released-CM-GEN") == "released-gen"
+    assert released_methods("gen, CMC") == released_methods(["gen", "released-cmc"]) == ["released-gen", "released-cmc"]
+    assert released_methods([]) == released_methods("") == []
     with pytest.raises(ValueError, match="released-<objective>"):
         canonical_method("released-nope")
     tiny_dataset(tmp_path / "data" / "props", "props", per_class=4)

@@ -96,6 +96,12 @@ def canonical_method(name: str) -> str:
     return RELEASED + objective if released else objective
 
 
+def released_methods(names: str | Sequence[str]) -> list[str]:
+    """``released-<objective>`` method names of released encoders: a list, or one comma-separated string (``"gen,cmc"``)."""
+    items = names.split(",") if isinstance(names, str) else list(names)
+    return [canonical_method(RELEASED + str(n).strip().removeprefix(RELEASED)) for n in items if str(n).strip()]
+
+
 def without_pretraining(method: str) -> bool:
     """Whether a result row is independent of the preset's pretraining seed (raw, scratch, a released encoder)."""
     family = _family(method)
