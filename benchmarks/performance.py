@@ -32,7 +32,6 @@ import datetime
 import json
 import math
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -619,18 +618,12 @@ def stage_times(runs: Path) -> list[tuple[str, float]] | None:
 
 
 def cpu_info() -> tuple[str, list[str]]:
-    """The CPU's model name and which of ``ISA_FLAGS`` it has (from /proc/cpuinfo)."""
-    model, flags = platform.processor() or "unknown", set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name" and model in ("unknown", platform.processor()):
-                model = value.strip()
-            elif key.strip() == "flags" and not flags:
-                flags = set(value.split())
-    except OSError:
-        pass
-    return model, [f for f in ISA_FLAGS if f in flags]
+    """The CPU's model name and which of ``ISA_FLAGS`` it has (``manifest.machine_info``, from /proc/cpuinfo)."""
+    from cmtouch.data.manifest import machine_info
+
+    info = machine_info()
+    flags = set((info["cpu_flags"] or "").split())
+    return info["cpu_model"] or "unknown", [f for f in ISA_FLAGS if f in flags]
 
 
 def uptime_line() -> str:

@@ -32,6 +32,7 @@ import pandas as pd
 from cmtouch.collect.config import CollectConfig
 from cmtouch.collect.runner import collect
 from cmtouch.data import tfrecord as tfr
+from cmtouch.data.manifest import machine_info
 from cmtouch.data.schema import CAMERA
 
 SETTINGS = (4, 0)
@@ -133,17 +134,6 @@ def decide(results: pd.DataFrame, steps: int) -> dict:
             "accuracy_step0": {int(s): {int(k): round(100 * v, 2) for k, v in step0.loc[s].items()} for s in SETTINGS}}
 
 
-def cpu_model() -> str:
-    """The CPU's model name (Linux), else the platform's machine string."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.machine()
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--work", type=Path, required=True, help="scratch directory (datasets, checkpoints)")
@@ -161,7 +151,7 @@ def main() -> None:
     args = p.parse_args()
     classes = tuple(int(c) for c in args.classes.split(","))
     seeds = tuple(int(s) for s in args.seeds.split(","))
-    record: dict = {"cpu": cpu_model(), "load_before": os.getloadavg(),
+    record: dict = {"cpu": machine_info()["cpu_model"] or platform.machine(), "load_before": os.getloadavg(),
                     "classes": list(classes), "per_class": args.per_class, "seeds": list(seeds), "steps": args.steps}
     record["collect_seconds"] = collect_both(args.work, classes, args.per_class, args.test_per_class, args.workers,
                                              args.episode_steps)
