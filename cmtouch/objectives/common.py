@@ -17,6 +17,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from cmtouch.models.heads import mlp
+
 
 @dataclass(frozen=True)
 class PairSet:
@@ -64,8 +66,8 @@ def to_device(tensors: Sequence[torch.Tensor], device: torch.device) -> list[tor
 
 
 def mlp_head(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
-    """The paper's 2-layer MLP (ReLU) + linear output."""
-    return nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
+    """The paper's 2-layer MLP (ReLU) + linear output (:func:`cmtouch.models.heads.mlp`; the registry inits it)."""
+    return mlp(in_dim, (hidden, hidden), out_dim)
 
 
 def symmetric_npairs(a: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
