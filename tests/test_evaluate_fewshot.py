@@ -11,7 +11,7 @@ from torch import nn
 
 from cmtouch.evaluate import features as F
 from cmtouch.evaluate import fewshot as FS
-from cmtouch.evaluate import probes
+from cmtouch.evaluate import fit_loop, probes, stacked
 
 torch.set_num_threads(1)
 FAST = FS.FewShotConfig(hidden=(32, 32), lr=3e-3, steps=150, eval_every=25, patience=3,
@@ -256,25 +256,25 @@ def _hard_tasks(shots: tuple[int, ...], seeds: int, c: int = 3, d: int = 6) -> l
     return out
 
 
-def _jobs(tasks: list[FS.FrozenTask], config: FS.FewShotConfig, with_val: bool) -> list[FS._Job]:
+def _jobs(tasks: list[FS.FrozenTask], config: FS.FewShotConfig, with_val: bool) -> list[fit_loop.FitJob]:
     jobs = []
     for t in tasks:
         p = FS._prepare(t, config, torch.device("cpu"))
         val = (p.x[p.va], p.y[p.va]) if with_val and p.va is not None else None
         x, y = (p.x[p.tr], p.y[p.tr]) if val is not None else (p.x, p.y)
-        jobs.append(FS._Job(p.fresh(), x, y, config.steps, FS._generator(p.seed, p.x.device), val))
+        jobs.append(fit_loop.FitJob(p.fresh(), x, y, config.steps, fit_loop.generator(p.seed, p.x.device), val))
     return jobs
 
 
 def test_a_batched_group_ends_with_each_separate_fits_weights():
     tasks = _hard_tasks((5, 10), 3)  # 15 and 30 episodes: minibatches of 8 from either
-    kw = dict(batch_size=BATCHED.batch_size, lr=BATCHED.lr, eval_every=BATCHED.eval_every, patience=BATCHED.patience,
-              eval_batch=BATCHED.eval_batch_size)
+    recipe = fit_loop.FitRecipe(BATCHED.batch_size, BATCHED.lr, BATCHED.eval_every, BATCHED.patience,
+                                BATCHED.eval_batch_size)
     for with_val in (True, False):
         separate, grouped = _jobs(tasks, BATCHED, with_val), _jobs(tasks, BATCHED, with_val)
         for j in separate:
-            j.used = FS._fit(j.model, j.x, j.y, steps=j.steps, gen=j.gen, val=j.val, **kw)
-        FS._fit_group(grouped, **kw)
+            fit_loop.fit(j, recipe)
+        stacked.fit_group(grouped, recipe)
         assert [j.used for j in grouped] == [j.used for j in separate]
         if with_val:  # members stopped early at different steps: each left the group with its own best state
             assert len({j.used for j in separate}) > 1 and min(j.used for j in separate) < BATCHED.steps
@@ -305,11 +305,11 @@ def test_minibatch_indices_are_todays_cpu_stream_and_full_batches_skip_the_gathe
             yield perm[pos: pos + b]
             pos += b
 
-    got = list(FS._batches(23, 5, 12, FS._generator(3, torch.device("cpu"))))
+    got = list(fit_loop.batches(23, 5, 12, fit_loop.generator(3, torch.device("cpu"))))
     want = list(reference(23, 5, 12, torch.Generator().manual_seed(3)))
     assert all(torch.equal(a, b) and a.device.type == "cpu" for a, b in zip(got, want)) and len(got) == 12
-    assert list(FS._batches(4, 8, 3, torch.Generator())) == [None] * 3
-    assert list(FS._batches(4, None, 2, torch.Generator())) == [None] * 2
+    assert list(fit_loop.batches(4, 8, 3, torch.Generator())) == [None] * 3
+    assert list(fit_loop.batches(4, None, 2, torch.Generator())) == [None] * 2
 
 
 def test_the_fit_key_names_what_the_fit_depends_on():

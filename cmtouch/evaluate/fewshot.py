@@ -22,16 +22,27 @@ Decisions (where the paper is silent; documented in the project's deviations):
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import hashlib
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
 from cmtouch.evaluate.features import POOLINGS, extract_features, pool
+from cmtouch.evaluate.fit_loop import (
+    FitJob,
+    FitRecipe,
+    Standardize,
+    check_xy,
+    fit,
+    generator,
+    predict_logits,
+    validation_split,
+)
+from cmtouch.evaluate.stacked import fit_many
+from cmtouch.models.heads import mlp
 from cmtouch.models.init import paper_init_
 from cmtouch.models.runtime import configure_cpu
 
@@ -129,39 +140,11 @@ class FewShotResult:
     n_train: int
 
 
-class Standardize(nn.Module):
-    """Fixed affine standardisation ``(x − mean) / std`` (buffers, not trained)."""
-
-    def __init__(self, mean: torch.Tensor, std: torch.Tensor) -> None:
-        super().__init__()
-        self.register_buffer("mean", mean.detach().clone().float())
-        self.register_buffer("std", std.detach().clone().float())
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
-        return (x - self.mean) / self.std
-
-    @classmethod
-    def fit(cls, x: torch.Tensor, enabled: bool = True) -> Standardize:
-        """Statistics of ``x`` [N, F]; identity when disabled; zero std → 1."""
-        if not enabled:
-            return cls(torch.zeros(x.shape[1]), torch.ones(x.shape[1]))
-        mean = x.mean(dim=0)
-        std = x.std(dim=0, unbiased=False)
-        std = torch.where(std > 1e-6, std, torch.ones_like(std))
-        return cls(mean, std)
-
-
 def mlp_classifier(in_dim: int, n_classes: int, hidden: tuple[int, ...] = (256, 256)) -> nn.Sequential:
-    """The few-shot MLP: Linear/ReLU per hidden size, then Linear to ``n_classes``."""
+    """The few-shot MLP (:func:`cmtouch.models.heads.mlp`: Linear/ReLU per hidden size, then Linear to ``n_classes``)."""
     if in_dim < 1 or n_classes < 2:
         raise ValueError(f"need in_dim >= 1 and n_classes >= 2, got {in_dim}, {n_classes}")
-    layers: list[nn.Module] = []
-    d = in_dim
-    for h in hidden:
-        layers += [nn.Linear(d, h), nn.ReLU()]
-        d = h
-    layers.append(nn.Linear(d, n_classes))
-    return paper_init_(nn.Sequential(*layers))
+    return paper_init_(mlp(in_dim, hidden, n_classes))
 
 
 class EncoderClassifier(nn.Module):
@@ -178,142 +161,25 @@ class EncoderClassifier(nn.Module):
         return self.head(self.norm(pool(self.encoder(x), self.pooling)))
 
 
-def _check_xy(x: np.ndarray, y: np.ndarray, n_classes: int, name: str) -> None:
-    if x.shape[0] != y.shape[0]:
-        raise ValueError(f"{name}: {x.shape[0]} inputs but {y.shape[0]} labels")
-    if x.shape[0] == 0:
-        raise ValueError(f"{name}: no episodes")
-    if y.ndim != 1 or (y.size and (y.min() < 0 or y.max() >= n_classes)):
-        raise ValueError(f"{name}: labels must be 1-d in [0, {n_classes}), got range [{y.min()}, {y.max()}]")
-    if not np.all(np.isfinite(x)):
-        raise ValueError(f"{name}: non-finite inputs")
+def _recipe(config: FewShotConfig, batch_size: int | None) -> FitRecipe:
+    return FitRecipe(batch_size, config.lr, config.eval_every, config.patience, config.eval_batch_size)
 
 
-def validation_split(y: np.ndarray, val_fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray] | None:
-    """Stratified carve of a validation part from the training labels.
-
-    Args:
-      y: training labels.
-      val_fraction: share of each class held out.
-      rng: randomness of the carve.
-
-    Returns:
-      (train indices, val indices), or ``None`` when some class would get no
-      validation episode or no training episode (then: fixed steps).
-    """
-    train_idx, val_idx = [], []
-    for c in np.unique(y):
-        idx = np.flatnonzero(y == c)
-        n_val = int(np.floor(idx.size * val_fraction + 1e-9))
-        if n_val < 1 or n_val >= idx.size:
-            return None
-        perm = rng.permutation(idx)
-        val_idx.append(perm[:n_val])
-        train_idx.append(perm[n_val:])
-    return np.sort(np.concatenate(train_idx)), np.sort(np.concatenate(val_idx))
-
-
-def _generator(seed: int, device: torch.device) -> torch.Generator:
-    """The minibatch generator of a fit, on the fit's device (on the CPU: today's stream exactly)."""
-    return torch.Generator(device=device).manual_seed(seed)
-
-
-def _batches(n: int, batch_size: int | None, steps: int, gen: torch.Generator) -> Iterator[torch.Tensor | None]:
-    """Yields ``None`` (the full range: no gather needed) or reshuffled minibatch indices.
-
-    The indices are drawn on the generator's device, so a fit on a GPU gathers
-    without a host copy each step; on the CPU the draws are the same stream as
-    a CPU ``torch.randperm`` with that generator.
-    """
-    if batch_size is None or batch_size >= n:
-        for _ in range(steps):
-            yield None
-        return
-    perm = torch.randperm(n, generator=gen, device=gen.device)
-    pos = 0
-    for _ in range(steps):
-        if pos + batch_size > n:
-            perm = torch.randperm(n, generator=gen, device=gen.device)
-            pos = 0
-        yield perm[pos : pos + batch_size]
-        pos += batch_size
-
-
-@torch.no_grad()
-def _predict_logits(model: nn.Module, x: torch.Tensor, batch: int) -> torch.Tensor:
-    model.eval()
-    out = torch.cat([model(x[i : i + batch]) for i in range(0, x.shape[0], batch)])
-    model.train()
-    return out
-
-
-def _fit(
-    model: nn.Module,
-    x: torch.Tensor,
-    y: torch.Tensor,
-    *,
-    steps: int,
-    batch_size: int | None,
-    lr: float,
-    gen: torch.Generator,
-    val: tuple[torch.Tensor, torch.Tensor] | None,
-    eval_every: int,
-    patience: int,
-    eval_batch: int,
-) -> int:
-    """Adam on cross-entropy; returns the step count to keep.
-
-    Without ``val`` trains exactly ``steps``; with ``val`` checks the
-    validation loss every ``eval_every`` steps, keeps the best state (loaded
-    back into ``model``) and stops after ``patience`` checks without improvement.
-    """
-    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=lr)
-    loss_fn = nn.CrossEntropyLoss()
-    best_loss, best_step, best_state, bad = float("inf"), steps, None, 0
-    model.train()
-    for step, idx in enumerate(_batches(x.shape[0], batch_size, steps, gen), start=1):
-        opt.zero_grad(set_to_none=True)
-        loss = loss_fn(model(x), y) if idx is None else loss_fn(model(x[idx]), y[idx])
-        loss.backward()
-        opt.step()
-        if val is not None and (step % eval_every == 0 or step == steps):
-            vloss = float(loss_fn(_predict_logits(model, val[0], eval_batch), val[1]))
-            if vloss < best_loss - 1e-6:
-                best_loss, best_step, bad = vloss, step, 0
-                best_state = copy.deepcopy(model.state_dict())
-            else:
-                bad += 1
-                if bad >= patience:
-                    break
-    if val is not None and best_state is not None:
-        model.load_state_dict(best_state)
-        return best_step
-    return steps
-
-
-def _run(
-    build: Callable[[torch.Tensor], nn.Module],
-    train_x: np.ndarray,
-    train_y: np.ndarray,
-    test_x: np.ndarray,
-    test_y: np.ndarray,
-    *,
-    steps: int,
-    batch_size: int | None,
-    config: FewShotConfig,
-    seed: int,
-) -> FewShotResult:
+def _run(build: Callable[[torch.Tensor], nn.Module], task: FrozenTask, *, steps: int, batch_size: int | None,
+         config: FewShotConfig) -> FewShotResult:
     """Shared driver: seeded init, optional early stopping + refit, test accuracy.
 
-    ``build(x_fit)`` must return a fresh model (its random init drawn from the
-    global torch RNG, which is seeded here inside ``fork_rng``); ``x_fit`` is
-    the training input used for its standardisation statistics.
+    ``task`` holds the training and test inputs (features, or touch inputs for
+    the encoder paths), labels and seed. ``build(x_fit)`` must return a fresh
+    model (its random init drawn from the global torch RNG, which is seeded
+    here inside ``fork_rng``); ``x_fit`` is the training input used for its
+    standardisation statistics.
     """
     configure_cpu(config.num_threads)
-    dev = torch.device(config.device)
-    xt = torch.as_tensor(np.ascontiguousarray(train_x), dtype=torch.float32, device=dev)
+    dev, seed, train_y = torch.device(config.device), task.seed, task.train_y
+    xt = torch.as_tensor(np.ascontiguousarray(task.train_x), dtype=torch.float32, device=dev)
     yt = torch.as_tensor(train_y, dtype=torch.long, device=dev)
-    xs = torch.as_tensor(np.ascontiguousarray(test_x), dtype=torch.float32, device=dev)
+    xs = torch.as_tensor(np.ascontiguousarray(task.test_x), dtype=torch.float32, device=dev)
     carve = validation_split(train_y, config.val_fraction, np.random.default_rng(seed)) if config.val_fraction > 0 else None
 
     def fresh() -> nn.Module:
@@ -321,31 +187,26 @@ def _run(
             torch.manual_seed(seed)
             return build(xt).to(dev)
 
-    common = dict(lr=config.lr, eval_every=config.eval_every, patience=config.patience, eval_batch=config.eval_batch_size)
+    recipe = _recipe(config, batch_size)
     if carve is None:
-        model = fresh()
-        gen = _generator(seed, dev)
-        used = _fit(model, xt, yt, steps=steps, batch_size=batch_size, gen=gen, val=None, **common)
-        n_train = train_y.size
+        job = FitJob(fresh(), xt, yt, steps, generator(seed, dev), None)
+        used, n_train = fit(job, recipe), train_y.size
     else:
         tr, va = (torch.as_tensor(i, device=dev) for i in carve)
-        model = fresh()
-        gen = _generator(seed, dev)
-        used = _fit(model, xt[tr], yt[tr], steps=steps, batch_size=batch_size, gen=gen, val=(xt[va], yt[va]), **common)
-        n_train = int(tr.numel())
+        job = FitJob(fresh(), xt[tr], yt[tr], steps, generator(seed, dev), (xt[va], yt[va]))
+        used, n_train = fit(job, recipe), int(tr.numel())
         if config.refit:
-            model = fresh()
-            gen = _generator(seed, dev)
-            _fit(model, xt, yt, steps=used, batch_size=batch_size, gen=gen, val=None, **common)
+            job = FitJob(fresh(), xt, yt, used, generator(seed, dev), None)
+            fit(job, recipe)
             n_train = train_y.size
-    preds = _predict_logits(model, xs, config.eval_batch_size).argmax(dim=1).cpu().numpy()
-    acc = float(np.mean(preds == test_y))
+    preds = predict_logits(job.model, xs, config.eval_batch_size).argmax(dim=1).cpu().numpy()
+    acc = float(np.mean(preds == task.test_y))
     return FewShotResult(acc, preds, int(used), carve is not None, int(n_train))
 
 
 def _check_frozen(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray, n_classes: int) -> None:
-    _check_xy(train_x, train_y, n_classes, "few-shot train")
-    _check_xy(test_x, test_y, n_classes, "few-shot test")
+    check_xy(train_x, train_y, n_classes, "few-shot train")
+    check_xy(test_x, test_y, n_classes, "few-shot test")
     if train_x.ndim != 2 or test_x.ndim != 2 or train_x.shape[1] != test_x.shape[1]:
         raise ValueError(f"features must be [N, F] with equal F, got {train_x.shape} and {test_x.shape}")
 
@@ -386,7 +247,8 @@ def fewshot_frozen(
     def build(x: torch.Tensor) -> nn.Module:
         return _frozen_model(x, n_classes, config)
 
-    return _run(build, train_x, train_y, test_x, test_y, steps=config.steps, batch_size=config.batch_size, config=config, seed=seed)
+    task = FrozenTask(train_x, train_y, test_x, test_y, n_classes, seed)
+    return _run(build, task, steps=config.steps, batch_size=config.batch_size, config=config)
 
 
 # ----------------------------------------------------------------------------- many frozen-feature fits at once
@@ -394,7 +256,7 @@ def fewshot_frozen(
 
 @dataclasses.dataclass(frozen=True)
 class FrozenTask:
-    """The inputs of one ``fewshot_frozen`` call (see there), for ``fewshot_frozen_many``."""
+    """The inputs of one ``fewshot_frozen`` call (see there), for ``fewshot_frozen_many`` (and of one encoder fit)."""
 
     train_x: np.ndarray
     train_y: np.ndarray
@@ -426,19 +288,6 @@ def frozen_fit_key(task: FrozenTask, config: FewShotConfig) -> str:
     return h.hexdigest()
 
 
-@dataclasses.dataclass
-class _Job:
-    """One fit of ``_fit``'s contract: a fresh model, its data, its step budget, its generator and validation."""
-
-    model: nn.Sequential
-    x: torch.Tensor
-    y: torch.Tensor
-    steps: int
-    gen: torch.Generator
-    val: tuple[torch.Tensor, torch.Tensor] | None
-    used: int = 0
-
-
 def fewshot_frozen_many(tasks: Sequence[FrozenTask], *, config: FewShotConfig = FewShotConfig()) -> list[FewShotResult]:
     """``fewshot_frozen`` of every task, fits of one shape trained ``config.fit_group`` at a time.
 
@@ -459,19 +308,18 @@ def fewshot_frozen_many(tasks: Sequence[FrozenTask], *, config: FewShotConfig = 
     configure_cpu(config.num_threads)
     dev = torch.device(config.device)
     prepared = [_prepare(t, config, dev) for t in tasks]
-    fit_kw = dict(batch_size=config.batch_size, lr=config.lr, eval_every=config.eval_every, patience=config.patience,
-                  eval_batch=config.eval_batch_size, group=config.fit_group)
+    recipe = _recipe(config, config.batch_size)
     # Phase 1: the validation fits (they choose the step counts); phase 2: every final fit.
-    val_jobs = {i: _Job(p.fresh(), p.x[p.tr], p.y[p.tr], config.steps, _generator(p.seed, dev), (p.x[p.va], p.y[p.va]))
+    val_jobs = {i: FitJob(p.fresh(), p.x[p.tr], p.y[p.tr], config.steps, generator(p.seed, dev), (p.x[p.va], p.y[p.va]))
                 for i, p in enumerate(prepared) if p.tr is not None}
-    _fit_many(list(val_jobs.values()), **fit_kw)
-    final: dict[int, _Job] = {}
+    fit_many(list(val_jobs.values()), recipe, config.fit_group)
+    final: dict[int, FitJob] = {}
     for i, p in enumerate(prepared):
         if i not in val_jobs:
-            final[i] = _Job(p.fresh(), p.x, p.y, config.steps, _generator(p.seed, dev), None)
+            final[i] = FitJob(p.fresh(), p.x, p.y, config.steps, generator(p.seed, dev), None)
         elif config.refit:
-            final[i] = _Job(p.fresh(), p.x, p.y, val_jobs[i].used, _generator(p.seed, dev), None)
-    _fit_many(list(final.values()), **fit_kw)
+            final[i] = FitJob(p.fresh(), p.x, p.y, val_jobs[i].used, generator(p.seed, dev), None)
+    fit_many(list(final.values()), recipe, config.fit_group)
     out = []
     for i, (t, p) in enumerate(zip(tasks, prepared)):
         model = final[i].model if i in final else val_jobs[i].model
@@ -480,7 +328,7 @@ def fewshot_frozen_many(tasks: Sequence[FrozenTask], *, config: FewShotConfig = 
         if i in val_jobs and i not in final:  # no refit: the validation fit's training part
             assert p.tr is not None
             n_train = int(p.tr.numel())
-        preds = _predict_logits(model, p.xs, config.eval_batch_size).argmax(dim=1).cpu().numpy()
+        preds = predict_logits(model, p.xs, config.eval_batch_size).argmax(dim=1).cpu().numpy()
         out.append(FewShotResult(float(np.mean(preds == np.asarray(t.test_y))), preds, int(used), i in val_jobs, n_train))
     return out
 
@@ -518,148 +366,6 @@ def _prepare(task: FrozenTask, config: FewShotConfig, dev: torch.device) -> _Pre
     return _Prepared(xt, yt, xs, tr, va, seed, fresh)
 
 
-def _fit_many(jobs: list[_Job], *, batch_size: int | None, lr: float, eval_every: int, patience: int, eval_batch: int,
-              group: int) -> None:
-    """Runs every job (``job.used`` and the job's model set as ``_fit`` would), ``group`` alike at a time.
-
-    Jobs are alike when their models have the same layer shapes and their
-    minibatches the same size; a group of one is ``_fit`` itself.
-    """
-    common = dict(lr=lr, eval_every=eval_every, patience=patience, eval_batch=eval_batch)
-    by_shape: dict[tuple, list[_Job]] = {}
-    for job in jobs:
-        n = int(job.x.shape[0])
-        eff = n if batch_size is None or batch_size >= n else batch_size
-        shapes = tuple(tuple(p.shape) for p in job.model.parameters())
-        by_shape.setdefault((eff, shapes), []).append(job)
-    for alike in by_shape.values():
-        alike.sort(key=lambda j: j.steps)  # members that stop together leave the group together
-        n_groups = -(-len(alike) // group)
-        for chunk in np.array_split(np.arange(len(alike)), n_groups):
-            members = [alike[i] for i in chunk]
-            if len(members) == 1:
-                j = members[0]
-                j.used = _fit(j.model, j.x, j.y, steps=j.steps, batch_size=batch_size, gen=j.gen, val=j.val, **common)
-            else:
-                _fit_group(members, batch_size=batch_size, **common)
-
-
-@dataclasses.dataclass
-class _Track:
-    """A group member's early-stopping record, as ``_fit`` keeps it."""
-
-    best_step: int
-    best_loss: float = float("inf")
-    best_state: dict[str, torch.Tensor] | None = None
-    bad: int = 0
-
-
-def _mlp_layers(model: nn.Sequential) -> tuple[Standardize, list[nn.Linear]]:
-    """The standardisation and the linear layers of a ``fewshot_frozen`` model (ReLU between the linears)."""
-    norm, mlp = model[0], model[1]
-    assert isinstance(norm, Standardize) and isinstance(mlp, nn.Sequential)
-    return norm, [m for m in mlp if isinstance(m, nn.Linear)]
-
-
-def _fit_group(jobs: list[_Job], *, batch_size: int | None, lr: float, eval_every: int, patience: int,
-               eval_batch: int) -> None:
-    """``_fit`` of each job, all trained at once: stacked weights, ``baddbmm``, one Adam.
-
-    Adam is elementwise and the summed loss gives each model its own
-    gradient, so a member's update depends on nothing but its own data. Each
-    member draws its minibatches from its own generator exactly as ``_fit``;
-    its validation losses are computed on its own module, as ``_fit`` does;
-    when it reaches its step count or its patience, its weights (or its best
-    state) are written back to its module and it leaves the stack, its Adam
-    state carried over for the others.
-    """
-    loss_fn = nn.CrossEntropyLoss()
-    dev = jobs[0].x.device
-    layers = [_mlp_layers(j.model) for j in jobs]
-    n_max = max(int(j.x.shape[0]) for j in jobs)
-    xpad = torch.zeros(len(jobs), n_max, jobs[0].x.shape[1], device=dev)
-    ypad = torch.zeros(len(jobs), n_max, dtype=torch.long, device=dev)
-    with torch.no_grad():
-        for m, (j, (norm, _)) in enumerate(zip(jobs, layers)):
-            xpad[m, : j.x.shape[0]] = norm(j.x)  # elementwise: equal to standardising each gathered minibatch
-            ypad[m, : j.y.shape[0]] = j.y
-    params: list[torch.Tensor] = []
-    for li in range(len(layers[0][1])):
-        params.append(nn.Parameter(torch.stack([lin[li].weight.detach() for _, lin in layers])))
-        params.append(nn.Parameter(torch.stack([lin[li].bias.detach() for _, lin in layers]).unsqueeze(1)))
-    opt = torch.optim.Adam(params, lr=lr)
-    batches = [_batches(int(j.x.shape[0]), batch_size, j.steps, j.gen) for j in jobs]
-    full = [torch.arange(int(j.x.shape[0]), device=dev) for j in jobs]
-    track = [_Track(best_step=j.steps) for j in jobs]
-    active = list(range(len(jobs)))
-    step = 0
-    while active:
-        step += 1
-        idx = [next(batches[m]) for m in active]
-        if all(i is None for i in idx) and len({int(jobs[m].x.shape[0]) for m in active}) == 1:
-            xb, yb = xpad[:, : jobs[active[0]].x.shape[0]], ypad[:, : jobs[active[0]].x.shape[0]]
-        else:
-            rows = torch.stack([full[m] if i is None else i for m, i in zip(active, idx)])
-            pick = torch.arange(len(active), device=dev).unsqueeze(1)
-            xb, yb = xpad[pick, rows], ypad[pick, rows]
-        opt.zero_grad(set_to_none=True)
-        h = xb
-        for li in range(0, len(params), 2):
-            h = torch.baddbmm(params[li + 1], h, params[li].transpose(1, 2))
-            if li + 2 < len(params):
-                h = torch.relu(h)
-        per_model = nn.functional.cross_entropy(h.flatten(0, 1), yb.flatten(), reduction="none").view(yb.shape)
-        per_model.mean(dim=1).sum().backward()
-        opt.step()
-        done = []
-        for pos, m in enumerate(active):
-            job, t = jobs[m], track[m]
-            stop = step == job.steps
-            if job.val is not None and (step % eval_every == 0 or step == job.steps):
-                _write_back(layers[m][1], params, pos)
-                vloss = float(loss_fn(_predict_logits(job.model, job.val[0], eval_batch), job.val[1]))
-                if vloss < t.best_loss - 1e-6:
-                    t.best_loss, t.best_step, t.bad = vloss, step, 0
-                    t.best_state = copy.deepcopy(job.model.state_dict())
-                else:
-                    t.bad += 1
-                    stop = stop or t.bad >= patience
-            if stop:
-                done.append(pos)
-                if job.val is not None and t.best_state is not None:
-                    job.model.load_state_dict(t.best_state)
-                    job.used = t.best_step
-                else:
-                    _write_back(layers[m][1], params, pos)
-                    job.used = job.steps
-        if done:
-            keep = [pos for pos in range(len(active)) if pos not in done]
-            active = [active[pos] for pos in keep]
-            if active:
-                sel = torch.as_tensor(keep, device=dev)
-                params, opt = _select(params, opt, sel, lr)
-                xpad, ypad = xpad[sel], ypad[sel]
-
-
-@torch.no_grad()
-def _write_back(linears: list[nn.Linear], params: list[torch.Tensor], pos: int) -> None:
-    """Copies stack member ``pos``'s weights into its own module's linear layers."""
-    for li, lin in enumerate(linears):
-        lin.weight.copy_(params[2 * li][pos])
-        lin.bias.copy_(params[2 * li + 1][pos, 0])
-
-
-def _select(params: list[torch.Tensor], opt: torch.optim.Adam, sel: torch.Tensor,
-            lr: float) -> tuple[list[torch.Tensor], torch.optim.Adam]:
-    """The stack's members ``sel`` as new parameters under a new Adam that carries their moments and step."""
-    kept = [nn.Parameter(p.detach()[sel].clone()) for p in params]
-    new = torch.optim.Adam(kept, lr=lr)
-    for old_p, p in zip(params, kept):
-        new.state[p] = {k: (v[sel].clone() if k in ("exp_avg", "exp_avg_sq") else v.clone())
-                        for k, v in opt.state[old_p].items()}
-    return kept, new
-
-
 def fewshot_encoder(
     make_encoder: Callable[[], nn.Module],
     train_inputs: np.ndarray,
@@ -694,8 +400,8 @@ def fewshot_encoder(
     """
     train_inputs, test_inputs = np.asarray(train_inputs), np.asarray(test_inputs)
     train_y, test_y = np.asarray(train_y, dtype=np.int64), np.asarray(test_y, dtype=np.int64)
-    _check_xy(train_inputs, train_y, n_classes, "few-shot train")
-    _check_xy(test_inputs, test_y, n_classes, "few-shot test")
+    check_xy(train_inputs, train_y, n_classes, "few-shot train")
+    check_xy(test_inputs, test_y, n_classes, "few-shot test")
     if train_inputs.ndim != 3 or test_inputs.ndim != 3:
         raise ValueError(f"touch inputs must be [N, T, D], got {train_inputs.shape} and {test_inputs.shape}")
 
@@ -712,10 +418,8 @@ def fewshot_encoder(
         norm = Standardize.fit(feats, config.standardize)
         return EncoderClassifier(encoder, norm, mlp_classifier(feats.shape[1], n_classes, config.hidden), config.pooling)
 
-    return _run(
-        build, train_inputs, train_y, test_inputs, test_y,
-        steps=config.encoder_steps, batch_size=config.encoder_batch_size, config=config, seed=seed,
-    )
+    task = FrozenTask(train_inputs, train_y, test_inputs, test_y, n_classes, seed)
+    return _run(build, task, steps=config.encoder_steps, batch_size=config.encoder_batch_size, config=config)
 
 
 def random_encoder_features(
