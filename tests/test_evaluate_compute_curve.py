@@ -32,7 +32,7 @@ def test_tsne_panels_are_the_step0_and_final_features_of_the_test_episodes(tmp_p
 
 
 def test_a_curve_that_reads_the_within_cells_equals_one_that_refits_them(tmp_path: Path, monkeypatch) -> None:
-    from cmtouch.evaluate import experiments as ex
+    from cmtouch.evaluate import fewshot as FS
     from cmtouch.evaluate import run
     from cmtouch.evaluate.fewshot import FewShotConfig
 
@@ -49,8 +49,8 @@ def test_a_curve_that_reads_the_within_cells_equals_one_that_refits_them(tmp_pat
     run.run_experiment("within", ["cmc", "random"], data=tmp_path / "data", checkpoints=tmp_path / "pretrain",
                        out=tmp_path / "results", cache=tmp_path / "features", **kw)  # final = cmc, step 0 = random
     fitted: list[int] = []
-    many = ex.fewshot_frozen_many
-    monkeypatch.setattr(ex, "fewshot_frozen_many", lambda tasks, **k: fitted.append(len(tasks)) or many(tasks, **k))
+    many = FS.fewshot_frozen_many
+    monkeypatch.setattr(FS, "fewshot_frozen_many", lambda tasks, **k: fitted.append(len(tasks)) or many(tasks, **k))
     curve_args = (tmp_path / "data", tmp_path / "pretrain", ["cmc"])
     refit = cc.curve_results(*curve_args, cache=tmp_path / "features", **kw)
     read = cc.curve_results(*curve_args, cache=tmp_path / "features", within=tmp_path / "results" / "within.csv", **kw)

@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from cmtouch.evaluate.experiments import NO_PRETRAIN, EpisodeOutcomes
+from cmtouch.evaluate.results import NO_PRETRAIN, EpisodeOutcomes
 from cmtouch.evaluate.stats import (
     CELL_KEYS,
     FACTOR_NAMES,
