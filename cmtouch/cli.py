@@ -14,7 +14,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("cmtouch.collect.cli", "collect episodes into official-schema TFRecords"),
     "inspect": ("cmtouch.data.inspect", "validate and summarise TFRecord files"),
     "pretrain": ("cmtouch.train.cli", "pretrain a touch encoder with a cross-modal objective"),
-    "fewshot": ("cmtouch.evaluate.cli", "run one few-shot experiment"),
+    "fewshot": ("cmtouch.report.fewshot_cli", "run one few-shot experiment"),
 }
 
 

@@ -182,9 +182,11 @@ def test_cli_rejects_unknown_experiment_and_runs_baselines(tmp_path, capsys):
     (tmp_path / "data" / "ycb").mkdir(parents=True)
     write_episodes(tmp_path / "data" / "ycb" / "ycb_train.tfrecord", episodes(3))
     write_episodes(tmp_path / "data" / "ycb" / "ycb_val.tfrecord", episodes(1))
-    rc = cli.main(["--experiment", "within", "--dataset", "ycb", "--objective", "raw", "--objective", "random",
-                   "--shots", "1", "3", "--seeds", "1", "--steps", "20", "--out", str(tmp_path / "out"),
-                   "--data", str(tmp_path / "data"), "--report"])
+    from cmtouch.report import fewshot_cli  # cmtouch fewshot: the run, then with --report its report
+
+    rc = fewshot_cli.main(["--experiment", "within", "--dataset", "ycb", "--objective", "raw", "--objective", "random",
+                           "--shots", "1", "3", "--seeds", "1", "--steps", "20", "--out", str(tmp_path / "out"),
+                           "--data", str(tmp_path / "data"), "--report"])
     assert rc == 0
     res = ex.read_results(tmp_path / "out" / "within.csv")
     assert set(res["method"]) == {"raw", "random-frozen"} and (res["n_test"] == 10).all()

@@ -209,4 +209,6 @@ def test_curve_bands_treat_the_seeds_as_crossed() -> None:
     assert both["design"].iloc[0] == "P2 × S3" and both["ci_low"].iloc[0] < 0.5 < 0.55 < both["ci_high"].iloc[0]
     one = cc.summarize(pd.DataFrame(rows[:3]))
     assert np.isnan(one["ci_low"].iloc[0]) and one["mean"].iloc[0] == pytest.approx(np.mean([r["accuracy"] for r in rows[:3]]))
-    assert cc._tick(both, "props:all", 600) == "600\n1/4,000"
+    from cmtouch.report import compute_curve as figure
+
+    assert figure._tick(both, "props:all", 600) == "600\n1/4,000"

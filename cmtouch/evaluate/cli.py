@@ -18,8 +18,10 @@ states the input rule (the target task's training statistics for every encoder) 
 
 Outputs in ``--out``: ``<experiment>.csv`` (tidy results), ``<experiment>_episodes.npz`` (every test
 episode's outcome, which the verdicts resample), for pose also
-``pose_confusion.npz``; with ``--report`` the tables, figures and findings of
-this run under ``--out/report``.
+``pose_confusion.npz``. ``cmtouch fewshot`` is this command with ``--report``
+(the tables, figures and findings of this run under ``--out/report``), which
+``cmtouch.report.fewshot_cli`` adds above it: evaluation writes results, the
+report reads them.
 """
 
 from __future__ import annotations
@@ -28,12 +30,18 @@ import argparse
 import inspect
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate.features import POOLINGS
 from cmtouch.evaluate.fewshot import FewShotConfig
 from cmtouch.evaluate.run import BASELINES, canonical_method, run_experiment
 from cmtouch.train.arguments import Flag, add_config_arguments, config_values
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from cmtouch.evaluate.tasks import Confusions
 
 
 def _objectives() -> tuple[str, ...]:
@@ -72,7 +80,6 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--root-seed", type=int, default=_RUN["root_seed"].default)
     p.add_argument("--finetune", action="store_true", help="add <objective>+finetune")
     p.add_argument("--probes", action="store_true", help="add <objective>+linear and <objective>+knn")
-    p.add_argument("--report", action="store_true", help="also write tables, figures and findings to OUT/report")
     p.add_argument("--progress", action="store_true")
     add_config_arguments(p, FewShotConfig, {
         "pooling": Flag(choices=("auto", *POOLINGS),
@@ -82,7 +89,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str]) -> int:
-    """Entry point of ``cmtouch fewshot``.
+    """Entry point of the experiment run (``cmtouch fewshot`` without ``--report``).
 
     Args:
       argv: arguments after ``fewshot``.
@@ -90,28 +97,18 @@ def main(argv: list[str]) -> int:
     Returns:
       0 on success, 2 on a usage error.
     """
-    args = parser().parse_args(argv)
-    if args.experiment not in ex.EXPERIMENTS:
-        print(f"cmtouch fewshot: unknown experiment {args.experiment!r}; valid: {', '.join(ex.EXPERIMENTS)}", file=sys.stderr)
-        return 2
+    return execute(parser().parse_args(argv))[0]
+
+
+def execute(args: argparse.Namespace) -> tuple[int, tuple[pd.DataFrame, Confusions] | None]:
+    """Runs the experiment ``args`` describe: (exit status, its results and confusions; None on an error)."""
     try:
-        names: list[str] = []
-        for o in args.objective:
-            names += list(_objectives()) + list(BASELINES) if o == "all" else [canonical_method(o)]
-        names = list(dict.fromkeys(names))
-        config = FewShotConfig(**config_values(FewShotConfig, args))
+        names, config = _methods_and_config(args)
     except ValueError as e:
         print(f"cmtouch fewshot: {e}", file=sys.stderr)
-        return 2
-    if args.data is None:
-        print("cmtouch fewshot: --data is required", file=sys.stderr)
-        return 2
-    needs_ckpt = [n for n in names if n not in BASELINES]
-    if needs_ckpt and args.checkpoints is None:
-        print(f"cmtouch fewshot: --checkpoints is required for {', '.join(needs_ckpt)}", file=sys.stderr)
-        return 2
+        return 2, None
     try:
-        results, confusions = run_experiment(
+        outcome = run_experiment(
             args.experiment, names, data=args.data, checkpoints=args.checkpoints, out=args.out,
             datasets=args.dataset, shots=args.shots, seeds=args.seeds, config=config, cache=args.cache,
             root_seed=args.root_seed, finetune=args.finetune, probes=args.probes, progress=args.progress,
@@ -119,23 +116,36 @@ def main(argv: list[str]) -> int:
             feature_variants=args.feature_variants, source_variants=args.source_variants)
     except FileNotFoundError as e:  # a missing dataset or checkpoint: its own message names it
         print(f"cmtouch fewshot: error: {e}", file=sys.stderr)
-        return 2
+        return 2, None
     except OSError as e:  # a full disk or an unwritable output: the path, the cause and what to do
         from cmtouch.files import os_error_line
 
         print(f"cmtouch fewshot: error: {os_error_line(e, 'rerun the same command (cached features are kept)')}",
               file=sys.stderr)
-        return 2
+        return 2, None
     except ValueError as e:  # bad data or checkpoint: one line, named
         print(f"cmtouch fewshot: error: {e}", file=sys.stderr)
-        return 2
-    print(f"wrote {args.out / f'{args.experiment}.csv'} ({len(results)} rows)")
-    if args.report:
-        from cmtouch.report import claims, radar, tables
+        return 2, None
+    print(f"wrote {args.out / f'{args.experiment}.csv'} ({len(outcome[0])} rows)")
+    return 0, outcome
 
-        rep = args.out / "report"
-        tables.write_all(results, rep, shots=args.shots)
-        radar.write_all(results, rep, confusions or None)
-        claims.write_findings(results, rep, episodes=ex.read_episodes(ex.episodes_path(args.out / f"{args.experiment}.csv")))
-        print(f"wrote report to {rep}")
-    return 0
+
+def _methods_and_config(args: argparse.Namespace) -> tuple[list[str], FewShotConfig]:
+    """The canonical method names and the recipe of ``args``.
+
+    Raises:
+      ValueError: an unknown experiment, method or recipe value, or a missing ``--data`` / ``--checkpoints``.
+    """
+    if args.experiment not in ex.EXPERIMENTS:
+        raise ValueError(f"unknown experiment {args.experiment!r}; valid: {', '.join(ex.EXPERIMENTS)}")
+    names: list[str] = []
+    for o in args.objective:
+        names += list(_objectives()) + list(BASELINES) if o == "all" else [canonical_method(o)]
+    names = list(dict.fromkeys(names))
+    config = FewShotConfig(**config_values(FewShotConfig, args))
+    if args.data is None:
+        raise ValueError("--data is required")
+    needs_ckpt = [n for n in names if n not in BASELINES]
+    if needs_ckpt and args.checkpoints is None:
+        raise ValueError(f"--checkpoints is required for {', '.join(needs_ckpt)}")
+    return names, config

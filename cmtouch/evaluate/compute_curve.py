@@ -12,13 +12,14 @@ one dataset and seed run together (``fewshot_frozen_many``), and cells the
 within experiment already fitted identically are read from its results. Raw features
 and scratch, from the within experiment, are the reference lines. Each point
 carries its pretraining compute (touch steps and its share of the paper's).
-The figure and CSV land under ``figures/<preset>/``.
+The CSV lands under ``figures/<preset>/``, the figure
+(``cmtouch.report.compute_curve.plot``, with the paper's method names) beside it.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -28,9 +29,10 @@ from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate.features import cached_feature_set, weights_digest
 from cmtouch.evaluate.fewshot import FewShotConfig
 from cmtouch.evaluate.run import find_checkpoint, load_pool, load_source_encoder, target_statistics, train_inputs
+from cmtouch.evaluate.scaling import PAPER_TOUCH_STEPS
 from cmtouch.files import atomic_write_text
+from cmtouch.models.touch import Normalizer
 from cmtouch.pretrain_plan import run_dir
-from cmtouch.report.paper_numbers import PAPER_PRETRAIN_TOUCH_STEPS as PAPER_TOUCH_STEPS
 
 
 def curve_results(
@@ -63,8 +65,6 @@ def curve_results(
     """
     from tqdm.auto import tqdm
 
-    from cmtouch.train import list_checkpoints
-
     known = ex.known_cells(ex.episodes_path(within)) if within is not None else None
     frames = []
     bar = tqdm(total=len(datasets) * len(pretrain_seeds) * len(objectives), desc="compute curve (runs)",
@@ -75,21 +75,8 @@ def curve_results(
         stats = target_statistics(train_inputs(pool))
         for seed in pretrain_seeds:
             # Every distinct encoder of this (dataset, seed) is one method of one within run, so its fits batch.
-            features: dict[str, ex.Method] = {}
-            points: list[tuple[str, int, int, str]] = []  # (objective, step, touch steps, weights digest)
-            for obj in objectives:
-                kept = list_checkpoints(run_dir(checkpoints, obj, ds, "all", seed))
-                if not kept:
-                    raise FileNotFoundError(f"compute curve: no checkpoints of {obj} {ds}:all seed {seed}")
-                for step, path in kept:
-                    enc = load_source_encoder(path)
-                    module = enc.frozen(stats)
-                    key = weights_digest(module)
-                    if key not in features:
-                        feats = cached_feature_set(module, pool.inputs, cache, source=path, device=config.device)
-                        features[key] = ex.FrozenFeatures(feats[config.pooling])
-                    points.append((obj, step, enc.touch_steps, key))
-                bar.update(1)
+            features, points = _kept_encoders(checkpoints, objectives, (ds, seed), (pool, stats), (cache, config),
+                                              bar.update)
             res = ex.run_within(pool, features, shots=shots, seeds=seeds, config=config, root_seed=root_seed, known=known)
             by_key = dict(tuple(res.groupby("method", sort=False)))
             frames += [by_key[key].assign(method=obj, pretrain_step=step, pretrain_seed=seed, pretrain_touch_steps=touch)
@@ -97,6 +84,36 @@ def curve_results(
     bar.close()
     curve = pd.concat(frames, ignore_index=True)
     return curve.assign(paper_compute_share=curve["pretrain_touch_steps"] / PAPER_TOUCH_STEPS)
+
+
+def _kept_encoders(checkpoints: Path, objectives: Sequence[str], run: tuple[str, int],
+                   target: tuple[ex.EpisodePool, Normalizer], features_at: tuple[Path, FewShotConfig],
+                   done: Callable[[int], object]) -> tuple[dict[str, ex.Method], list[tuple[str, int, int, str]]]:
+    """The frozen features of every distinct kept encoder of (dataset, seed) ``run``, and each checkpoint's point.
+
+    Returns:
+      (weights digest → features, [(objective, step, touch steps, weights digest)]); ``done(1)`` after each objective.
+    """
+    from cmtouch.train import list_checkpoints
+
+    (ds, seed), (pool, stats), (cache, config) = run, target, features_at
+    assert pool.inputs is not None
+    features: dict[str, ex.Method] = {}
+    points: list[tuple[str, int, int, str]] = []
+    for obj in objectives:
+        kept = list_checkpoints(run_dir(checkpoints, obj, ds, "all", seed))
+        if not kept:
+            raise FileNotFoundError(f"compute curve: no checkpoints of {obj} {ds}:all seed {seed}")
+        for step, path in kept:
+            enc = load_source_encoder(path)
+            module = enc.frozen(stats)
+            key = weights_digest(module)
+            if key not in features:
+                feats = cached_feature_set(module, pool.inputs, cache, source=path, device=config.device)
+                features[key] = ex.FrozenFeatures(feats[config.pooling])
+            points.append((obj, step, enc.touch_steps, key))
+        done(1)
+    return features, points
 
 
 def summarize(curve: pd.DataFrame) -> pd.DataFrame:
@@ -124,61 +141,6 @@ def reference_lines(within: pd.DataFrame, methods: Sequence[str] = ("raw", "scra
     """Mean accuracy of the reference methods per (target, shot) from the within results."""
     w = within[(within["experiment"] == "within") & within["method"].isin(methods)].dropna(subset=["accuracy"])
     return w.groupby(["target", "method", "shot"])["accuracy"].mean().reset_index()
-
-
-def plot(summary: pd.DataFrame, references: pd.DataFrame, stem: str | os.PathLike[str], title: str = "") -> list[Path]:
-    """One panel per (dataset, shot): accuracy vs pretraining steps per objective.
-
-    Bands: the 95 % interval over pretraining × few-shot seeds (``summarize``); tick labels
-    give each step's share of the paper's pretraining compute where the summary has it.
-    """
-    import matplotlib.pyplot as plt
-
-    from cmtouch.files import save_figure
-    from cmtouch.report.tables import display_name
-
-    targets = sorted(summary["target"].unique())
-    shots = sorted(summary["shot"].unique())
-    fig, axes = plt.subplots(len(targets), len(shots), figsize=(3.6 * len(shots), 2.9 * len(targets)), squeeze=False)
-    colours = plt.get_cmap("tab10")
-    methods = list(dict.fromkeys(summary["method"]))
-    for i, tgt in enumerate(targets):
-        for j, k in enumerate(shots):
-            ax = axes[i][j]
-            for c, m in enumerate(methods):
-                d = summary[(summary["target"] == tgt) & (summary["shot"] == k) & (summary["method"] == m)].sort_values("pretrain_step")
-                if d.empty:
-                    continue
-                x = d["pretrain_step"].clip(lower=0) + 1  # log axis: step 0 is drawn at 1
-                ax.plot(x, d["mean"] * 100, "o-", ms=3, lw=1.2, color=colours(c % 10), label=display_name(m))
-                ax.fill_between(x, (d["ci_low"] * 100).clip(0, 100), (d["ci_high"] * 100).clip(0, 100),
-                                color=colours(c % 10), alpha=0.08, lw=0)
-            for m, style in (("raw", "--"), ("scratch", ":")):
-                r = references[(references["target"] == tgt) & (references["shot"] == k) & (references["method"] == m)]
-                if not r.empty:
-                    ax.axhline(float(r["accuracy"].iloc[0]) * 100, ls=style, c="k", lw=1, label=m)
-            ax.set_xscale("log")
-            steps = sorted(summary.loc[summary["target"] == tgt, "pretrain_step"].unique())
-            ax.set_xticks([s + 1 for s in steps], [_tick(summary, tgt, s) for s in steps])
-            ax.minorticks_off()
-            ax.set_ylim(0, 100)
-            ax.set_title(f"{tgt} · {k}-shot", fontsize=9)
-            ax.set_xlabel("pretraining steps (log scale; 0 = untrained)", fontsize=8)
-            ax.set_ylabel("accuracy %", fontsize=8)
-            ax.tick_params(labelsize=7)
-    handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="center right", fontsize=7, frameon=False)
-    fig.suptitle(title or "Frozen-feature few-shot accuracy against pretraining compute (step 0 = frozen random init)", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 0.87, 0.96))
-    return save_figure(fig, stem)
-
-
-def _tick(summary: pd.DataFrame, target: str, step: int) -> str:
-    """``"600"`` and, when known, its share of the paper's compute below (``"1/4000"``)."""
-    share = summary.loc[(summary["target"] == target) & (summary["pretrain_step"] == step)].get("paper_compute_share")
-    if share is None or not np.isfinite(share.max()) or share.max() <= 0:
-        return str(step)
-    return f"{step}\n1/{1 / share.max():,.0f}"
 
 
 def write(curve: pd.DataFrame, summary: pd.DataFrame, out_dir: str | os.PathLike[str]) -> dict[str, Path]:

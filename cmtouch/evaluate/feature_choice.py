@@ -19,6 +19,7 @@ import json
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -93,7 +94,7 @@ def read_choice(results_dir: str | os.PathLike[str]) -> str:
     return str(json.loads(path.read_text())["headline"])
 
 
-def validation_results(pool: ex.EpisodePool, features: Mapping[str, Mapping[str, np.ndarray]], **run_kw) -> pd.DataFrame:
+def validation_results(pool: ex.EpisodePool, features: Mapping[str, Mapping[str, np.ndarray]], **run_kw: Any) -> pd.DataFrame:
     """Few-shot accuracy on the validation carve for each pooling.
 
     Args:

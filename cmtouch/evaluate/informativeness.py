@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -27,6 +27,13 @@ import pandas as pd
 from cmtouch.data.schema import OBJECT_ID, TOUCH_INPUT_KEYS, touch_input
 from cmtouch.evaluate.features import raw_features
 from cmtouch.files import atomic_write_text
+
+if TYPE_CHECKING:
+    import argparse
+
+    from matplotlib.figure import Figure
+
+    from cmtouch.evaluate.fewshot import FewShotConfig, FrozenTask
 
 # ---------------------------------------------------------------------------
 # Classifier inputs
@@ -112,10 +119,7 @@ def informativeness_curve(
     Returns:
       Rows of (shots, seed, accuracy, n_train, n_test, n_classes, chance).
     """
-    import torch
-
-    from cmtouch.evaluate.fewshot import FewShotConfig, fewshot_encoder, fewshot_frozen
-    from cmtouch.models.touch import Normalizer, TouchEncoder
+    from cmtouch.evaluate.fewshot import FewShotConfig, FrozenTask
 
     if classifier not in ("encoder", "raw"):
         raise ValueError(f"unknown classifier {classifier!r}; valid: encoder, raw")
@@ -125,6 +129,11 @@ def informativeness_curve(
     y_all = np.array([remap[c] for c in labels])
     train_idx, test_idx = split_train_test(labels, index, n_test)
     x = np.asarray(data["inputs"], np.float32)[:, ::time_stride]
+    if classifier == "raw":
+        cfg = FewShotConfig(lr=lr, steps=raw_steps, val_fraction=0.0, batch_size=256, num_threads=1)
+    else:
+        cfg = FewShotConfig(lr=lr, encoder_steps=encoder_steps, encoder_batch_size=32, val_fraction=0.0,
+                            num_threads=1)  # one thread: no oversubscription stalls
     rows = []
     for k in shots:
         tr = train_idx[index[train_idx] < n_test + k]
@@ -133,23 +142,31 @@ def informativeness_curve(
             raise ValueError(f"{k} shots need {n_test + k} episodes per class; the smallest class has "
                              f"{per.min() + n_test}")
         for s in seeds:
-            if classifier == "raw":
-                cfg = FewShotConfig(lr=lr, steps=raw_steps, val_fraction=0.0, batch_size=256, num_threads=1)
-                res = fewshot_frozen(raw_classifier_features(x[tr]), y_all[tr], raw_classifier_features(x[test_idx]),
-                                     y_all[test_idx], len(classes), config=cfg, seed=s)
-            else:
-                norm = Normalizer.from_arrays(x[tr])
-                with torch.no_grad():
-                    xtr = norm(torch.from_numpy(x[tr])).numpy()
-                    xte = norm(torch.from_numpy(x[test_idx])).numpy()
-                cfg = FewShotConfig(lr=lr, encoder_steps=encoder_steps, encoder_batch_size=32, val_fraction=0.0,
-                                    num_threads=1)  # one thread: no oversubscription stalls
-                res = fewshot_encoder(TouchEncoder, xtr, y_all[tr], xte, y_all[test_idx], len(classes),
-                                      config=cfg, seed=s)
-            rows.append({"shots": k, "seed": s, "accuracy": res.accuracy, "n_train": len(tr),
+            task = FrozenTask(x[tr], y_all[tr], x[test_idx], y_all[test_idx], len(classes), s)
+            acc = _classify(task, classifier, cfg)
+            rows.append({"shots": k, "seed": s, "accuracy": acc, "n_train": len(tr),
                          "n_test": len(test_idx), "n_classes": len(classes), "chance": 1 / len(classes),
                          "classifier": classifier})
     return pd.DataFrame(rows)
+
+
+def _classify(task: FrozenTask, classifier: str, cfg: FewShotConfig) -> float:
+    """Test accuracy of the raw-feature MLP or the encoder classifier on ``task``'s touch inputs."""
+    import torch
+
+    from cmtouch.evaluate.fewshot import fewshot_encoder, fewshot_frozen
+    from cmtouch.models.touch import Normalizer, TouchEncoder
+
+    x_train, y_train, x_test, y_test, n_classes, seed = (task.train_x, task.train_y, task.test_x, task.test_y,
+                                                         task.n_classes, task.seed)
+    if classifier == "raw":
+        return fewshot_frozen(raw_classifier_features(x_train), y_train, raw_classifier_features(x_test), y_test,
+                              n_classes, config=cfg, seed=seed).accuracy
+    norm = Normalizer.from_arrays(x_train)
+    with torch.no_grad():
+        xtr = norm(torch.from_numpy(x_train)).numpy()
+        xte = norm(torch.from_numpy(x_test)).numpy()
+    return fewshot_encoder(TouchEncoder, xtr, y_train, xte, y_test, n_classes, config=cfg, seed=seed).accuracy
 
 
 # ---------------------------------------------------------------------------
@@ -169,7 +186,7 @@ def plot_curves(
     figsize: tuple[float, float] = (4.5, 3.0),
     marker_size: float | None = None,
     legend: Mapping[str, Any] | None = None,
-):
+) -> Figure:
     """Test accuracy by training episodes per class (log scale), one line per curve.
 
     Args:
@@ -225,30 +242,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     seed) and a ``.png``/``.pdf`` plot of accuracy by episodes per class into
     ``--out``; episodes are cached (and extended) under ``--out/cache``.
     """
-    import argparse
     import time
 
     from cmtouch.collect.exploration import GenerationConfig, generate_episodes
     from cmtouch.data.objects import object_set
     from cmtouch.files import save_figure
 
-    p = argparse.ArgumentParser(prog="python -m cmtouch.evaluate.informativeness", description=main.__doc__)
-    p.add_argument("--dataset", default="props", choices=("props", "ycb"))
-    p.add_argument("--classes", default="all", help="comma-separated class ids, or 'all'")
-    p.add_argument("--per-class", type=int, required=True, help="episodes per class (test + train)")
-    p.add_argument("--test", type=int, default=10, help="test episodes per class (indices 0..test-1)")
-    p.add_argument("--shots", default="1,10,100", help="training episodes per class, comma-separated")
-    p.add_argument("--classifier", default="encoder", choices=("encoder", "raw"))
-    p.add_argument("--encoder-steps", type=int, default=600)
-    p.add_argument("--time-stride", type=int, default=1, help="encoder classifier: keep every k-th step (1 = all)")
-    p.add_argument("--seeds", type=int, default=1)
-    p.add_argument("--policy", default="mpo")
-    p.add_argument("--policy-kwargs", default="{}", help="JSON of the policy's keyword arguments")
-    p.add_argument("--env-kwargs", default="{}", help="JSON of extra EnvConfig fields, e.g. '{\"position_jitter\": 0.004}'")
-    p.add_argument("--episode-steps", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--out", required=True)
+    p = _parser()
     a = p.parse_args(argv)
 
     classes = list(object_set(a.dataset, "all")) if a.classes == "all" else [int(c) for c in a.classes.split(",")]
@@ -284,6 +284,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(curve.groupby("shots")["accuracy"].agg(["mean", "std", "count"]).to_string())
     print(f"generation {t1 - t0:.0f} s, classifier {t2 - t1:.0f} s → {stem}.csv")
     return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    """The command line of :func:`main`."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m cmtouch.evaluate.informativeness", description=main.__doc__)
+    p.add_argument("--dataset", default="props", choices=("props", "ycb"))
+    p.add_argument("--classes", default="all", help="comma-separated class ids, or 'all'")
+    p.add_argument("--per-class", type=int, required=True, help="episodes per class (test + train)")
+    p.add_argument("--test", type=int, default=10, help="test episodes per class (indices 0..test-1)")
+    p.add_argument("--shots", default="1,10,100", help="training episodes per class, comma-separated")
+    p.add_argument("--classifier", default="encoder", choices=("encoder", "raw"))
+    p.add_argument("--encoder-steps", type=int, default=600)
+    p.add_argument("--time-stride", type=int, default=1, help="encoder classifier: keep every k-th step (1 = all)")
+    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--policy", default="mpo")
+    p.add_argument("--policy-kwargs", default="{}", help="JSON of the policy's keyword arguments")
+    p.add_argument("--env-kwargs", default="{}", help="JSON of extra EnvConfig fields, e.g. '{\"position_jitter\": 0.004}'")
+    p.add_argument("--episode-steps", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--out", required=True)
+    return p
 
 
 if __name__ == "__main__":

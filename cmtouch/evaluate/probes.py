@@ -122,25 +122,34 @@ def linear_probe(
         # A single training class: logistic regression is degenerate; predict it.
         preds = np.full(test_y.shape, train_y[0])
         return ProbeResult(float(np.mean(preds == test_y)), preds, use)
-    if use == "sklearn":
-        if not sklearn_available():
-            raise ValueError("backend 'sklearn' requested but scikit-learn is not installed")
-        from sklearn.linear_model import LogisticRegression
-
-        clf = LogisticRegression(C=c, max_iter=max_iter)
-        with warnings.catch_warnings():
-            # At 1–2 shots every class has ~one sample: sklearn's note about it says nothing here.
-            warnings.filterwarnings("ignore", message="The number of unique classes is greater than 50%")
-            clf.fit(xtr, train_y)
-        preds = clf.predict(xte).astype(np.int64)
-    else:
-        w, b = _torch_logreg(xtr, train_y, n_classes, c, max_iter)
-        scores = xte @ w + b
-        # Classes never seen in training get no probability mass in sklearn; match that.
-        absent = np.setdiff1d(np.arange(n_classes), np.unique(train_y))
-        scores[:, absent] = -np.inf
-        preds = scores.argmax(axis=1).astype(np.int64)
+    preds = _sklearn_logreg(xtr, train_y, xte, c, max_iter) if use == "sklearn" else _torch_predict(
+        xtr, train_y, xte, n_classes, c, max_iter)
     return ProbeResult(float(np.mean(preds == test_y)), preds, use)
+
+
+def _sklearn_logreg(xtr: np.ndarray, train_y: np.ndarray, xte: np.ndarray, c: float, max_iter: int) -> np.ndarray:
+    """scikit-learn's multinomial logistic regression: the predicted classes of ``xte``."""
+    if not sklearn_available():
+        raise ValueError("backend 'sklearn' requested but scikit-learn is not installed")
+    from sklearn.linear_model import LogisticRegression
+
+    clf = LogisticRegression(C=c, max_iter=max_iter)
+    with warnings.catch_warnings():
+        # At 1–2 shots every class has ~one sample: sklearn's note about it says nothing here.
+        warnings.filterwarnings("ignore", message="The number of unique classes is greater than 50%")
+        clf.fit(xtr, train_y)
+    return clf.predict(xte).astype(np.int64)
+
+
+def _torch_predict(xtr: np.ndarray, train_y: np.ndarray, xte: np.ndarray, n_classes: int, c: float,
+                   max_iter: int) -> np.ndarray:
+    """The torch logistic regression's predicted classes of ``xte``."""
+    w, b = _torch_logreg(xtr, train_y, n_classes, c, max_iter)
+    scores = xte @ w + b
+    # Classes never seen in training get no probability mass in sklearn; match that.
+    absent = np.setdiff1d(np.arange(n_classes), np.unique(train_y))
+    scores[:, absent] = -np.inf
+    return scores.argmax(axis=1).astype(np.int64)
 
 
 def knn(
