@@ -191,3 +191,26 @@ def test_cli_rejects_unknown_experiment_and_runs_baselines(tmp_path, capsys):
     res = ex.read_results(tmp_path / "out" / "within.csv")
     assert set(res["method"]) == {"raw", "random-frozen"} and (res["n_test"] == 10).all()
     assert (tmp_path / "out" / "report" / "fewshot_main.md").exists()
+
+
+def test_the_experiment_table_gives_each_tasks_sets_rows_and_labels():
+    from cmtouch.data.objects import YCB_NAMES, YCB_SET2
+
+    obj, is_test, ori = np.repeat(np.arange(10), 2), np.tile([False, True], 10), np.tile([3, 7], 10)
+    ycb = ex.EpisodePool("ycb", obj, is_test, ori)
+    specs = ex.EXPERIMENT_SPECS
+    assert tuple(specs) == ex.EXPERIMENTS == ("within", "unseen", "cross", "pose")
+    [within] = specs["within"].tasks("ycb", "all", ycb)
+    assert (within.source, within.target) == ("ycb:all", "ycb:all") and within.rows.tolist() == list(range(20))
+    [unseen] = specs["unseen"].tasks("ycb", "set1", ycb)  # Set1 → Set2: only Set2's classes
+    assert (unseen.source, unseen.target) == ("ycb:set1", "ycb:set2") and set(obj[unseen.rows]) == set(YCB_SET2)
+    [cross] = specs["cross"].tasks("props", "all", ycb)
+    assert (cross.source, cross.target, len(cross.rows)) == ("props:all", "ycb:all", 20)
+    assert specs["cross"].target_dataset("props") == "ycb" and specs["unseen"].target_dataset("ycb") == "ycb"
+    assert [s for s in ex.EXPERIMENTS if specs[s].transfers] == ["unseen", "cross"]  # the ~src variant's experiments
+    pose = specs["pose"].tasks("ycb", "all", ycb)
+    assert [t.object_name for t in pose] == list(YCB_NAMES[:10]) and all(t.labels is not None for t in pose)
+    assert all(set(np.asarray(t.labels)[t.rows]) == {3, 7} and t.target == "ycb:pose" for t in pose)
+    assert specs["pose"].blocks(["props"]) == ["ycb"] and specs["unseen"].blocks(["props", "ycb"]) == ["props", "ycb"]
+    with pytest.raises(ValueError, match="unknown experiment 'nope'; valid: within, unseen, cross, pose"):
+        ex.experiment_spec("nope")
