@@ -36,6 +36,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cmtouch.evaluate import fewshot as FS  # noqa: E402
+from cmtouch.evaluate import fit_loop, stacked  # noqa: E402
 
 RECIPE: dict[str, Any] = dict(steps=300, lr=1e-3, batch_size=64, patience=3, eval_every=50, num_threads=1)
 
@@ -50,12 +51,12 @@ def _features(c: int, dim: int, k: int, n_test: int, seed: int) -> FS.FrozenTask
     return FS.FrozenTask(x, y, xt, yt, c, seed)
 
 
-def _jobs(tasks: list[FS.FrozenTask], config: FS.FewShotConfig, steps: int) -> list[FS._Job]:
+def _jobs(tasks: list[FS.FrozenTask], config: FS.FewShotConfig, steps: int) -> list[fit_loop.FitJob]:
     dev = torch.device(config.device)
     out = []
     for t in tasks:
         p = FS._prepare(t, config, dev)
-        out.append(FS._Job(p.fresh(), p.x, p.y, steps, FS._generator(p.seed, dev), None))
+        out.append(fit_loop.FitJob(p.fresh(), p.x, p.y, steps, fit_loop.generator(p.seed, dev), None))
     return out
 
 
@@ -63,8 +64,8 @@ def group_ratios(sizes: list[int], models: int, steps: int, repeats: int) -> lis
     """Separate vs stacked seconds for ``models`` same-shape fits, per stack size."""
     config = FS.FewShotConfig(**RECIPE)
     tasks = [_features(48, 128, 5, 1, seed) for seed in range(models)]
-    kw: dict[str, Any] = dict(batch_size=config.batch_size, lr=config.lr, eval_every=config.eval_every,
-                              patience=config.patience, eval_batch=config.eval_batch_size)
+    recipe = fit_loop.FitRecipe(config.batch_size, config.lr, config.eval_every, config.patience,
+                                config.eval_batch_size)
     best: dict[int, float] = {}
     for _ in range(repeats):
         for g in [1, *sizes]:
@@ -72,10 +73,10 @@ def group_ratios(sizes: list[int], models: int, steps: int, repeats: int) -> lis
             t0 = time.perf_counter()
             if g == 1:
                 for j in jobs:
-                    FS._fit(j.model, j.x, j.y, steps=j.steps, gen=j.gen, val=None, **kw)
+                    fit_loop.fit(j, recipe)
             else:
                 for i in range(0, len(jobs), g):
-                    FS._fit_group(jobs[i:i + g], **kw)
+                    stacked.fit_group(jobs[i:i + g], recipe)
             best[g] = min(best.get(g, float("inf")), time.perf_counter() - t0)
     return [dict(kind="group", size=g, fits=models, steps=steps, seconds=round(best[g], 3),
                  ms_per_fit_step=round(1e3 * best[g] / (models * steps), 4), ratio=round(best[1] / best[g], 3))

@@ -155,12 +155,14 @@ def random_encoder_of(root: Path | None, objectives: Sequence[str], dataset: str
     from cmtouch.objectives.registry import OBJECTIVES
     from cmtouch.train.checkpoint import list_checkpoints
 
-    candidates = list(dict.fromkeys([*objectives, *OBJECTIVES])) if root is not None else []
-    runs = [run_dir(root, o, dataset, subset, seed) for o in candidates]
-    for objective, d in zip(candidates, runs):
-        if any(step == 0 for step, _ in list_checkpoints(d)):
+    trained: list[Path] = []  # runs with checkpoints but no step 0
+    for objective in dict.fromkeys([*objectives, *OBJECTIVES]) if root is not None else ():
+        assert root is not None
+        d = run_dir(root, objective, dataset, subset, seed)
+        kept = list_checkpoints(d)
+        if any(step == 0 for step, _ in kept):
             return load_source_encoder(find_checkpoint(root, objective, dataset, subset, 0, seed))
-    trained = [d for d in runs if list_checkpoints(d)]
+        trained += [d] if kept else []
     if trained:
         raise FileNotFoundError(f"{trained[0]}: no step-0 checkpoint (ckpt-00000000.pt) for the random encoder of "
                                 f"{dataset}:{subset} seed {seed}; every run keeps step 0 now: rerun its pretraining")

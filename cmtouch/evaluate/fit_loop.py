@@ -20,6 +20,9 @@ from torch import nn
 class Standardize(nn.Module):
     """Fixed affine standardisation ``(x − mean) / std`` (buffers, not trained)."""
 
+    mean: torch.Tensor
+    std: torch.Tensor
+
     def __init__(self, mean: torch.Tensor, std: torch.Tensor) -> None:
         super().__init__()
         self.register_buffer("mean", mean.detach().clone().float())

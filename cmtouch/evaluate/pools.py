@@ -11,8 +11,9 @@ because they repeat the training episodes.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -40,7 +41,8 @@ def load_pool(data_dir: str | Path, dataset: str, *, verify: bool = True, allow_
         raise FileNotFoundError(f"no *.tfrecord* files for dataset {dataset!r} under {root}")
     if not files.test_paths:
         raise FileNotFoundError(f"no held-out episodes under {root} ({files.held_out_rule})")
-    episodes, is_test = [], []
+    episodes: list[Mapping[str, Any]] = []
+    is_test: list[bool] = []
     for ep, held in files.iter_labelled("all", keys=TOUCH_INPUT_KEYS):
         for key in TOUCH_INPUT_KEYS:
             if not np.all(np.isfinite(np.asarray(ep[key]))):

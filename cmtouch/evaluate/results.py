@@ -14,6 +14,7 @@ import io
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -71,7 +72,7 @@ def read_results(*paths: str | os.PathLike[str]) -> pd.DataFrame:
 
 def save_confusions(confusions: Mapping[tuple[str, str, int], np.ndarray], path: str | os.PathLike[str]) -> Path:
     """Writes confusion matrices to ``.npz`` (keys ``method|object|shot``), atomically."""
-    arrays = {}
+    arrays: dict[str, Any] = {}  # Any: numpy's stubs read **arrays as savez's own keywords
     for (method, obj, shot), cm in confusions.items():
         if "|" in method or "|" in obj:
             raise ValueError(f"'|' not allowed in method/object names: {method!r}, {obj!r}")
@@ -116,7 +117,7 @@ def write_episodes(records: Sequence[Mapping], path: str | os.PathLike[str]) -> 
     ``offsets``, the pool rows of its test episodes and whether each was
     classified correctly.
     """
-    arrays: dict[str, np.ndarray] = {}
+    arrays: dict[str, Any] = {}  # Any: as in save_confusions
     for k in ("experiment", "source", "target", "object", "method"):
         arrays[k] = np.array([str(r[k]) for r in records], dtype=str)
     for k in ("shot", "seed"):

@@ -174,7 +174,7 @@ def _write_back(linears: list[nn.Linear], params: list[torch.Tensor], pos: int) 
 def _select(params: list[torch.Tensor], opt: torch.optim.Adam, sel: torch.Tensor,
             lr: float) -> tuple[list[torch.Tensor], torch.optim.Adam]:
     """The stack's members ``sel`` as new parameters under a new Adam that carries their moments and step."""
-    kept = [nn.Parameter(p.detach()[sel].clone()) for p in params]
+    kept: list[torch.Tensor] = [nn.Parameter(p.detach()[sel].clone()) for p in params]
     new = torch.optim.Adam(kept, lr=lr)
     for old_p, p in zip(params, kept):
         new.state[p] = {k: (v[sel].clone() if k in ("exp_avg", "exp_avg_sq") else v.clone())

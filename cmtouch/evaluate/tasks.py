@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pandas as pd
@@ -276,7 +276,7 @@ def _cells(task: Task, rows: _TaskRows, seeds: Sequence[int], shots: Sequence[in
         subsets = (
             splits.nshot_subsets(rows.labels[rows.rows], feasible,
                                  seed=derive_seed(root_seed, "subset", target, object_name, str(seed)),
-                                 episode_ids=rows.rows, pool=rows.train_pool)
+                                 episode_ids=cast(Sequence[int], rows.rows), pool=cast(Sequence[int], rows.train_pool))
             if feasible else {}
         )
         for k in shots:
