@@ -306,3 +306,10 @@ def test_kernel_sockets_left_by_a_killed_pipeline_are_removed(env, tmp_path):
             s.close()
         for path in (left, live, listening):
             path.unlink(missing_ok=True)
+
+
+def test_the_library_digest_covers_every_module_of_the_pipeline_package():
+    """Editing any module of the package (not just its ``__init__``) changes the stage keys."""
+    files = source.library_files()
+    modules = {f"cmtouch/pipeline/{p.name}" for p in Path(pipeline.__file__).parent.glob("*.py")}
+    assert len(modules) > 2 and modules <= set(files)
