@@ -236,3 +236,37 @@ def test_compare_only_takes_a_rerun_a_checkout_or_a_figures_directory(rerun: Pat
     assert verify._layout(rerun, "smoke") == (rerun, None)
     for d in (own, clone, rerun):
         assert verify.main(["--preset", "smoke", "--compare-only", str(d)]) == 0, d
+
+
+def test_the_rerun_is_the_one_the_caller_gives(rerun: Path, tmp_path: Path, capsys) -> None:
+    """``main`` reruns through the callable it is given (the pipeline's, from the command line)."""
+    calls: list[tuple[str, Path]] = []
+
+    for p in SMOKE.glob("collect_informativeness_*.csv"):  # a whole rerun writes them too
+        shutil.copy(p, rerun / p.name)
+
+    def copies(preset: str, work: Path) -> None:
+        calls.append((preset, work))
+        shutil.copytree(rerun, work / "figures")
+
+    work = tmp_path / "work"
+    args = ["--preset", "smoke", "--work", str(work), "--reference-artifacts", str(rerun)]
+    assert verify.main(args, rerun=copies) == 0 and calls == [("smoke", work)]
+    assert "MATCH         tables/findings.csv: 8/8" in capsys.readouterr().out
+
+    def fails(preset: str, work: Path) -> str:
+        return "stage 04_tables failed"
+
+    assert verify.main(args, rerun=fails) == 1
+    err = capsys.readouterr().err
+    assert f"verify: the rerun failed: stage 04_tables failed; its notebooks are in {work / 'runs'}" in err
+    assert verify.main(["--preset", "smoke"]) == 2  # nothing to rerun with: only --compare-only works
+    assert "--compare-only" in capsys.readouterr().err
+
+
+def test_the_comparison_does_not_import_the_pipeline() -> None:
+    import subprocess
+    import sys
+
+    code = "import sys, cmtouch.report.verify; sys.exit('cmtouch.pipeline' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], cwd=ROOT).returncode == 0

@@ -34,7 +34,7 @@ What is compared, and within what:
   steps of one episode, 12.5 points at 8, and two seeds can agree by chance,
   std 0), ``floor`` = :data:`CELL_FLOOR` (5 points; ``--floor``); the same
   number of seeds, and a cell that is empty (not evaluated) in one is empty in
-  the other. Tables written before ``n_test`` was recorded use ``se = std/√n``
+  the other. A table without ``n_test`` (no column, or 0) uses ``se = std/√n``
   (or the other side's ``n_test``).
 * **Claim verdicts** (``tables/findings.csv``): equal, claim by claim.
 
@@ -52,12 +52,12 @@ import math
 import shutil
 import sys
 import tempfile
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 __all__ = [
-    "CELL_FLOOR", "CONTACT_ABS_TOL", "FINGERTIPS_ABS_TOL", "INFORMATIVENESS_FLOOR", "TableResult",
+    "CELL_FLOOR", "CONTACT_ABS_TOL", "FINGERTIPS_ABS_TOL", "INFORMATIVENESS_FLOOR", "Rerun", "TableResult",
     "compare_cells", "compare_contact_stats", "compare_dirs", "compare_findings", "compare_informativeness",
     "format_report", "main",
 ]
@@ -378,29 +378,26 @@ def _layout(d: Path, preset: str) -> tuple[Path, Path | None]:
     return d, None
 
 
-def main(argv: list[str] | None = None) -> int:
+#: Runs a preset into a work directory (``work/runs``, ``work/figures``, ``work/artifacts``) and returns
+#: None when it finished, else why it ended early, in one line (a bad preset, a failing stage, another
+#: run holding the directory); a failed write raises ``OSError``, a signal ``KeyboardInterrupt``. The
+#: pipeline gives it (:func:`cmtouch.pipeline.rerun_into`), so the comparison does not depend on the pipeline.
+Rerun = Callable[[str, Path], str | None]
+
+
+def main(argv: list[str] | None = None, rerun: Rerun | None = None) -> int:
     """``python -m cmtouch.report.verify``: rerun a preset (or take a rerun) and compare it with the record.
 
+    Args:
+      argv: the command line (default ``sys.argv[1:]``).
+      rerun: what reruns the preset; without one only ``--compare-only`` works.
+
     Returns:
-      0 when every compared table matches, 1 on a mismatch, 2 on a usage error.
+      0 when every compared table matches, 1 on a mismatch or a failed rerun, 2 on a usage error.
     """
     from cmtouch.paths import artifacts_dir, figures_dir
 
-    p = argparse.ArgumentParser(prog="python -m cmtouch.report.verify", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="smoke", help="the preset to rerun and compare (default smoke)")
-    p.add_argument("--reference", type=Path, help="the committed figures (default figures/<preset>)")
-    p.add_argument("--reference-artifacts", type=Path,
-                   help="where the reference's informativeness CSVs are when its figures have none "
-                        "(default artifacts/<preset>, if present)")
-    p.add_argument("--compare-only", type=Path, metavar="DIR",
-                   help="compare an existing rerun (DIR/figures + DIR/artifacts, or a figures directory); run nothing")
-    p.add_argument("--work", type=Path, metavar="DIR",
-                   help="rerun into DIR (kept); default a fresh temporary directory, removed afterwards unless --keep")
-    p.add_argument("--keep", action="store_true", help="keep the temporary rerun (its path is printed)")
-    p.add_argument("--floor", type=float, default=CELL_FLOOR, help=f"least tolerance on a few-shot cell, points (default {CELL_FLOOR:g})")
-    args = p.parse_args(argv)
-
+    args = _parser().parse_args(argv)
     reference = args.reference or figures_dir(args.preset)
     if not reference.is_dir():
         print(f"verify: no reference directory {reference}", file=sys.stderr)
@@ -416,39 +413,76 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         rerun_figures, rerun_artifacts = _layout(args.compare_only, args.preset)
     else:
-        from cmtouch import pipeline
-        from cmtouch.files import os_error_line
-        from cmtouch.locks import LockedError
-
-        work = args.work
-        try:
-            if work is None:
-                work = Path(tempfile.mkdtemp(prefix=f"cmtouch-verify-{args.preset}-"))
-                cleanup = None if args.keep else work
-            work.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            err.filename = err.filename or str(work or tempfile.gettempdir())
-            print(f"verify: {os_error_line(err, 'rerun (TMPDIR sets where the rerun goes)')}", file=sys.stderr)
-            return 1
-        print(f"verify: rerunning preset {args.preset!r} into {work}", flush=True)
-        # One line for every way the rerun can end early; its directory is kept, to look into or resume
-        # (python -m cmtouch.report.verify --work DIR reruns into it, resuming).
-        resume = f"rerun with --work {work} to resume"
-        try:
-            with pipeline.interruptible():
-                pipeline.run(args.preset, runs_dir=work / "runs", figures_dir=work / "figures",
-                             artifacts_dir=work / "artifacts")
-        except (pipeline.PipelineError, LockedError) as err:
-            print(f"verify: the rerun failed: {err}; its notebooks are in {work / 'runs'}; {resume}", file=sys.stderr)
-            return 1
-        except OSError as err:
-            print(f"verify: the rerun failed: {os_error_line(err, resume)}", file=sys.stderr)
-            return 1
-        except KeyboardInterrupt:
-            print(f"verify: interrupted; {resume}", file=sys.stderr)
-            return 130
+        if rerun is None:
+            print("verify: nothing reruns the preset here; run python -m cmtouch.report.verify, "
+                  "or give --compare-only DIR", file=sys.stderr)
+            return 2
+        done = _rerun(args, rerun)
+        if isinstance(done, int):
+            return done
+        work, cleanup = done
         rerun_figures, rerun_artifacts = work / "figures", work / "artifacts"
+    return _compare(args, reference, ref_artifacts, rerun_figures, rerun_artifacts, cleanup)
 
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m cmtouch.report.verify", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="smoke", help="the preset to rerun and compare (default smoke)")
+    p.add_argument("--reference", type=Path, help="the committed figures (default figures/<preset>)")
+    p.add_argument("--reference-artifacts", type=Path,
+                   help="where the reference's informativeness CSVs are when its figures have none "
+                        "(default artifacts/<preset>, if present)")
+    p.add_argument("--compare-only", type=Path, metavar="DIR",
+                   help="compare an existing rerun (DIR/figures + DIR/artifacts, or a figures directory); run nothing")
+    p.add_argument("--work", type=Path, metavar="DIR",
+                   help="rerun into DIR (kept); default a fresh temporary directory, removed afterwards unless --keep")
+    p.add_argument("--keep", action="store_true", help="keep the temporary rerun (its path is printed)")
+    p.add_argument("--floor", type=float, default=CELL_FLOOR, help=f"least tolerance on a few-shot cell, points (default {CELL_FLOOR:g})")
+    return p
+
+
+def _rerun(args: argparse.Namespace, rerun: Rerun) -> tuple[Path, Path | None] | int:
+    """Reruns the preset into ``--work`` or a fresh temporary directory.
+
+    Returns:
+      The work directory and the directory to remove once everything matches (None: keep it), or the
+      exit status when the rerun ended early.
+    """
+    from cmtouch.files import os_error_line
+
+    work = args.work
+    cleanup = None
+    try:
+        if work is None:
+            work = Path(tempfile.mkdtemp(prefix=f"cmtouch-verify-{args.preset}-"))
+            cleanup = None if args.keep else work
+        work.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        err.filename = err.filename or str(work or tempfile.gettempdir())
+        print(f"verify: {os_error_line(err, 'rerun (TMPDIR sets where the rerun goes)')}", file=sys.stderr)
+        return 1
+    print(f"verify: rerunning preset {args.preset!r} into {work}", flush=True)
+    # One line for every way the rerun can end early; its directory is kept, to look into or resume
+    # (python -m cmtouch.report.verify --work DIR reruns into it, resuming).
+    resume = f"rerun with --work {work} to resume"
+    try:
+        failed = rerun(args.preset, work)
+    except OSError as err:
+        print(f"verify: the rerun failed: {os_error_line(err, resume)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"verify: interrupted; {resume}", file=sys.stderr)
+        return 130
+    if failed is not None:
+        print(f"verify: the rerun failed: {failed}; its notebooks are in {work / 'runs'}; {resume}", file=sys.stderr)
+        return 1
+    return work, cleanup
+
+
+def _compare(args: argparse.Namespace, reference: Path, ref_artifacts: Path | None, rerun_figures: Path,
+             rerun_artifacts: Path | None, cleanup: Path | None) -> int:
+    """Compares the rerun with the reference, prints the report; removes ``cleanup`` when everything matches."""
     print(f"verify: reference {reference}" + (f" (+ {ref_artifacts})" if ref_artifacts else "")
           + f"\n        rerun     {rerun_figures}" + (f" (+ {rerun_artifacts})" if rerun_artifacts else "") + "\n")
     results = compare_dirs(reference, rerun_figures, ref_artifacts, rerun_artifacts, floor=args.floor)
@@ -464,4 +498,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # The command line reruns through the pipeline, which sits above the report (it imports it).
+    from cmtouch.pipeline import rerun_into
+
+    raise SystemExit(main(rerun=rerun_into))
