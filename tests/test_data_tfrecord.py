@@ -322,7 +322,9 @@ def test_fuzz_reader_raises_only_corrupt_record_error(tmp_path):
 
 
 def test_pure_python_crc_backend_reads_and_checks(tmp_path, monkeypatch):
-    monkeypatch.setattr(tfr, "crc32c", tfr.crc32c_python)
+    from cmtouch.data import tfrecord_format
+
+    monkeypatch.setattr(tfrecord_format, "crc32c", tfr.crc32c_python)  # what masked_crc32c calls
     path, _ = _write(tmp_path, n=2, length=1)
     assert [e["episode_index"] for e in tfr.read_episodes(path)] == [0, 1]
     _mutate(path, _offsets(path)[1] + 20)

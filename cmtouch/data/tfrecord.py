@@ -19,31 +19,34 @@ grows chunk by chunk with the data, up to its declared length (≤
 ``max_record_bytes``), so a small compressed file cannot make the reader
 hold more than about the cap.
 
-CRC32C comes from the ``crc32c`` package (hardware accelerated, already a
-dependency of ``tfrecord``) when it is installed; otherwise a pure-python
-table implementation is used (a few MB/s, hundreds of times slower: correct,
-fine for tests and small files).
-:data:`CRC32C_BACKEND` says which.
+The frame and its checksums are in :mod:`cmtouch.data.tfrecord_format`,
+atomic writing in :mod:`cmtouch.data.tfrecord_writer`; this module reads,
+and holds the names of all three.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import gzip
-import hashlib
 import os
-import secrets
-import struct
 import zlib
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, BinaryIO
 
 import numpy as np
 
 from cmtouch.data import schema
 from cmtouch.data.schema import CorruptRecordError
-from cmtouch.files import fsync_dir
+from cmtouch.data.tfrecord_format import (
+    CRC32C_BACKEND,
+    HEADER,
+    crc32c,
+    crc32c_python,
+    frame_record,
+    masked_crc32c,
+    unpack_crc,
+)
+from cmtouch.data.tfrecord_writer import RecordWriter, write_episodes, write_records
 
 __all__ = [
     "CRC32C_BACKEND",
@@ -54,7 +57,9 @@ __all__ = [
     "RecordWriter",
     "TruncatedRecordError",
     "crc32c",
+    "crc32c_python",
     "expand_paths",
+    "frame_record",
     "iter_episodes",
     "iter_records",
     "masked_crc32c",
@@ -66,9 +71,6 @@ __all__ = [
 # Refuse records above this size even when the file is that long: an episode
 # of 200 steps at 64×64×3 is about 2.5 MB.
 DEFAULT_MAX_RECORD_BYTES = 1 << 30
-_HEADER = struct.Struct("<QI")
-_CRC = struct.Struct("<I")
-_MASK_DELTA = 0xA282EAD8
 _CHUNK = 1 << 20
 _GZIP_MAGIC = b"\x1f\x8b"
 
@@ -79,242 +81,6 @@ class TruncatedRecordError(CorruptRecordError):
 
 class ChecksumError(CorruptRecordError):
     """A stored masked CRC32C does not match the bytes it covers."""
-
-
-# --------------------------------------------------------------------------
-# CRC32C (Castagnoli).
-
-
-def _make_table() -> list[int]:
-    table = []
-    for i in range(256):
-        c = i
-        for _ in range(8):
-            c = (c >> 1) ^ 0x82F63B78 if c & 1 else c >> 1
-        table.append(c)
-    return table
-
-
-_TABLE = _make_table()
-
-
-def crc32c_python(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
-    """CRC32C of ``data`` in pure python (the fallback).
-
-    Args:
-      data: the bytes.
-      crc: a running CRC to continue from.
-
-    Returns:
-      The CRC32C as an unsigned 32-bit int.
-    """
-    table = _TABLE
-    crc ^= 0xFFFFFFFF
-    for b in bytes(data):
-        crc = table[(crc ^ b) & 0xFF] ^ (crc >> 8)
-    return crc ^ 0xFFFFFFFF
-
-
-try:
-    import crc32c as _crc32c_lib
-
-    def crc32c(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
-        """CRC32C of ``data`` (``crc32c`` package).
-
-        Args:
-          data: the bytes.
-          crc: a running CRC to continue from.
-
-        Returns:
-          The CRC32C as an unsigned 32-bit int.
-        """
-        return _crc32c_lib.crc32c(data, crc)
-
-    CRC32C_BACKEND = "crc32c"
-except ImportError:  # pragma: no cover - exercised only without the package.
-    crc32c = crc32c_python
-    CRC32C_BACKEND = "python"
-
-
-def masked_crc32c(data: bytes | bytearray | memoryview) -> int:
-    """TFRecord's masked CRC32C: rotate right by 15, add a constant.
-
-    Args:
-      data: the bytes.
-
-    Returns:
-      The masked checksum as an unsigned 32-bit int.
-    """
-    crc = crc32c(data)
-    return (((crc >> 15) | (crc << 17)) + _MASK_DELTA) & 0xFFFFFFFF
-
-
-def _frame_parts(data: bytes) -> tuple[bytes, bytes, bytes, bytes]:
-    # length, its CRC, the payload, its CRC: kept apart so a writer streams them without a copy.
-    length = struct.pack("<Q", len(data))
-    return length, _CRC.pack(masked_crc32c(length)), data, _CRC.pack(masked_crc32c(data))
-
-
-def frame_record(data: bytes) -> bytes:
-    """One record framed as TFRecord bytes (length, CRCs, data).
-
-    Args:
-      data: the payload.
-
-    Returns:
-      The bytes to append to a TFRecord file.
-    """
-    return b"".join(_frame_parts(data))
-
-
-# --------------------------------------------------------------------------
-# Writing.
-
-
-class RecordWriter:
-    """Writes a TFRecord file atomically.
-
-    Records go to a temporary file in the destination's directory; ``close``
-    flushes, fsyncs and renames it over ``path`` (``os.replace``), so readers
-    never see a half-written file. Leaving the ``with`` block on an exception
-    deletes the temporary file and leaves ``path`` untouched.
-
-    Attributes:
-      path: the destination.
-      sha256: hex digest of the file, set by ``close``.
-      count: records written so far.
-    """
-
-    def __init__(self, path: str | os.PathLike[str]):
-        self.path = os.fspath(path)
-        directory = os.path.dirname(os.path.abspath(self.path))
-        if not os.path.isdir(directory):
-            raise FileNotFoundError(f"directory of {self.path!r} does not exist")
-        base = os.path.basename(self.path)
-        self._tmp = os.path.join(directory, f".{base}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
-        try:
-            self._file: BinaryIO | None = open(self._tmp, "xb")
-        except OSError as e:
-            raise self._named(e) from e
-        self._hash = hashlib.sha256()
-        self.sha256: str | None = None
-        self.count = 0
-
-    def write(self, data: bytes | bytearray | memoryview) -> None:
-        """Appends one record.
-
-        Args:
-          data: the record payload (e.g. a serialized Example).
-        """
-        if self._file is None:
-            raise ValueError(f"writer for {self.path!r} is closed")
-        try:
-            for chunk in _frame_parts(bytes(data)):
-                self._file.write(chunk)
-                self._hash.update(chunk)
-        except OSError as e:
-            raise self._named(e) from e
-        self.count += 1
-
-    def _named(self, err: OSError) -> OSError:
-        """``err`` naming the destination (a failed write(2) names no file; the temporary means nothing)."""
-        return OSError(err.errno, err.strerror or str(err), self.path)
-
-    def close(self) -> str:
-        """Commits the file: flush, fsync, rename over ``path``.
-
-        Returns:
-          The sha256 hex digest of the written file.
-        """
-        if self._file is None:
-            if self.sha256 is None:
-                raise ValueError(f"writer for {self.path!r} was aborted")
-            return self.sha256
-        f, self._file = self._file, None
-        try:
-            try:
-                f.flush()
-                os.fsync(f.fileno())
-            finally:
-                f.close()
-        except OSError as e:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(self._tmp)
-            raise self._named(e) from e
-        os.replace(self._tmp, self.path)
-        fsync_dir(os.path.dirname(os.path.abspath(self.path)))
-        self.sha256 = self._hash.hexdigest()
-        return self.sha256
-
-    def abort(self) -> None:
-        """Discards everything written; ``path`` is left as it was."""
-        if self._file is not None:
-            f, self._file = self._file, None
-            with contextlib.suppress(OSError):  # closing flushes: on a full disk that fails again
-                f.close()
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(self._tmp)
-
-    def __enter__(self) -> RecordWriter:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
-
-
-def write_records(path: str | os.PathLike[str], records: Iterable[bytes]) -> str:
-    """Writes raw records to one TFRecord file, atomically.
-
-    Args:
-      path: the destination file.
-      records: the payloads, streamed.
-
-    Returns:
-      The sha256 hex digest of the file.
-    """
-    with RecordWriter(path) as w:
-        for r in records:
-            w.write(r)
-    assert w.sha256 is not None
-    return w.sha256
-
-
-def write_episodes(
-    path: str | os.PathLike[str],
-    episodes: Iterable[Mapping[str, Any]],
-    *,
-    check_dims: bool = True,
-) -> str:
-    """Writes episodes as official-format Examples, one per record, atomically.
-
-    Args:
-      path: the destination file.
-      episodes: episode dicts (data contract), streamed.
-      check_dims: require the contract's widths (see ``schema.encode_episode``).
-
-    Returns:
-      The sha256 hex digest of the file.
-
-    Raises:
-      SchemaError: an episode violates the contract (nothing is written); the
-        message gives the episode's position in ``episodes``.
-    """
-
-    def encoded() -> Iterator[bytes]:
-        for i, ep in enumerate(episodes):
-            try:
-                yield schema.encode_episode(ep, check_dims=check_dims)
-            except CorruptRecordError as e:
-                raise e.located(os.fspath(path), i) from None
-
-    return write_records(path, encoded())
-
-
-# --------------------------------------------------------------------------
-# Reading.
 
 
 @dataclasses.dataclass
@@ -495,36 +261,36 @@ def _scan_file(
         while True:
             resumable = False
             try:
-                header = src.read(_HEADER.size)
+                header = src.read(HEADER.size)
                 if not header:
                     return
-                if len(header) < _HEADER.size:
+                if len(header) < HEADER.size:
                     raise TruncatedRecordError(
                         f"file ends inside a record header (byte {pos}: {len(header)} of 12 bytes)"
                     )
-                length, length_crc = _HEADER.unpack(header)
+                length, length_crc = HEADER.unpack(header)
                 if masked_crc32c(header[:8]) != length_crc:
                     raise ChecksumError(f"length checksum mismatch at byte {pos} (corrupt length field)")
                 if length > max_record_bytes:
                     raise CorruptRecordError(
                         f"record at byte {pos} declares {length} bytes, above the limit {max_record_bytes}"
                     )
-                if src.size is not None and length + 4 > src.size - pos - _HEADER.size:
+                if src.size is not None and length + 4 > src.size - pos - HEADER.size:
                     raise TruncatedRecordError(
                         f"record at byte {pos} declares {length} bytes + 4 checksum bytes, "
-                        f"but only {src.size - pos - _HEADER.size} remain (truncated file)"
+                        f"but only {src.size - pos - HEADER.size} remain (truncated file)"
                     )
                 if select is not None and not select(path, index):
                     src.skip(length + 4)
                     index += 1
-                    pos += _HEADER.size + length + 4
+                    pos += HEADER.size + length + 4
                     continue
                 data = src.read_into(length)
                 crc = src.read(4)
                 if len(data) < length or len(crc) < 4:
                     raise TruncatedRecordError(f"file ends inside the record at byte {pos} (truncated file)")
                 resumable = True  # Framing is sound from here on: a bad record can be stepped over.
-                if masked_crc32c(data) != _CRC.unpack(crc)[0]:
+                if masked_crc32c(data) != unpack_crc(crc):
                     raise ChecksumError(f"data checksum mismatch in the record at byte {pos}")
                 item = data if decode is None else decode(data)
             except CorruptRecordError as e:
@@ -541,7 +307,7 @@ def _scan_file(
                 fstats.records += 1
                 yield index, item
             index += 1
-            pos += _HEADER.size + length + 4
+            pos += HEADER.size + length + 4
     finally:
         src.close()
 
