@@ -15,7 +15,7 @@ stages:
                  compare_episodes: 1, informativeness_shots: "1,5,10,20", informativeness_steps: 300}
   # Two one-thread processes side by side: CM-GEN's step costs ~3x CMC's on this CPU (0.58 s measured
   # on an AVX2-only AMD EPYC, two runs side by side), so the costliest runs go first. 1600 steps of
-  # 8 x 50 = 6.4e5 touch steps, 1/1500 of the paper's; 3200 (the issue's) would take ~95 min here.
+  # 8 x 50 = 6.4e5 touch steps, 1/1500 of the paper's; 3200 would take ~95 min here (docs/scaling.md).
   - notebook: 07_scaling_pretrain.ipynb
     needs: ["01_collection-props"]
     parameters: {objectives: [gen, cmc], seeds: [100, 101, 102], steps: 1600,

@@ -11,9 +11,8 @@ Head: v ⊙ x (element-wise product) → 256 ReLU → 256 ReLU → 5, softmax
 cross-entropy. The paper says only "given (v, x) we run them through a
 two-layers MLP" and "we follow the same setting described in [Aytar et al.]";
 we read that setting as combining the two embeddings by element-wise product
-before the classifier. Measured (4 props × 3 episodes, batches 4 × 20, K = 5,
-paper init, 200 steps at lr 1e-4): concat 1.613 → 1.604 (−0.6 %), product
-1.609 → 1.497 (−6.9 %); concat stays near ln 5 where the product learns.
+before the classifier: with it the loss falls where a concatenation stays near
+ln 5 (the check: docs/cmdc_head.md).
 """
 
 from __future__ import annotations
