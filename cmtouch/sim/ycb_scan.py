@@ -14,6 +14,7 @@ import dataclasses
 import functools
 import hashlib
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -132,11 +133,12 @@ def read_stl(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """
     import trimesh
 
-    mesh = trimesh.load(path, force="mesh")  # merges duplicate STL vertices
+    # trimesh types both as any Geometry; force="mesh" and concatenating meshes give a Trimesh.
+    mesh = cast("trimesh.Trimesh", trimesh.load(path, force="mesh"))  # merges duplicate STL vertices
     pieces = [p for p in mesh.split(only_watertight=False) if len(p.faces) > 3]
     if not pieces:
         raise ValueError(f"YCB scan {path} has no non-degenerate surface")
-    mesh = trimesh.util.concatenate(pieces) if len(pieces) > 1 else pieces[0]
+    mesh = cast("trimesh.Trimesh", trimesh.util.concatenate(pieces)) if len(pieces) > 1 else pieces[0]
     return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int32)
 
 
