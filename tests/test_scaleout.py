@@ -95,7 +95,7 @@ def test_ray_private_instance_is_loopback_with_token(local_shards, tmp_path, mon
     monkeypatch.setenv("HOME", str(tmp_path / "home"))  # No ~/.ray/auth_token: the executor makes its own.
     seen: dict = {}
 
-    class Probe(runner._RayExecutor):
+    class Probe(runner.RayExecutor):
         def map(self, tasks):
             ctx = self.ray.get_runtime_context()
             seen["gcs"] = ctx.gcs_address
@@ -105,7 +105,7 @@ def test_ray_private_instance_is_loopback_with_token(local_shards, tmp_path, mon
             seen["remote"] = {c.raddr.ip for c in _inet_sockets(pids | {os.getpid()}) if c.raddr}
             return super().map(tasks)
 
-    monkeypatch.setattr(runner, "_RayExecutor", Probe)
+    monkeypatch.setattr(runner, "RayExecutor", Probe)
     collect(CollectConfig(**TINY, workers=2, executor="ray"), tmp_path / "ray", progress=False)
     assert _shas(tmp_path / "ray") == local_shards
     assert seen["gcs"].startswith("127.0.0.1:"), seen

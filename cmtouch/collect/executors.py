@@ -69,7 +69,7 @@ def _ordered(submit: Callable[[tuple[int, int]], Any], get: Callable[[Any], Epis
         yield result
 
 
-class _InlineExecutor:
+class InlineExecutor:
     """Runs episodes in this process (``workers=1``)."""
 
     def __init__(self, config: CollectConfig, policy: str):
@@ -82,7 +82,7 @@ class _InlineExecutor:
         self.worker.close()
 
 
-class _ProcessExecutor:
+class ProcessExecutor:
     """Local worker processes (``spawn``), one episode per task."""
 
     def __init__(self, config: CollectConfig, policy: str, workers: int):
@@ -125,7 +125,7 @@ def _is_loopback(address: str) -> bool:
     return host in ("localhost", "::1") or host.startswith("127.")
 
 
-class _RayExecutor:
+class RayExecutor:
     """Ray tasks on the cluster at ``RAY_ADDRESS``, else on a private local instance.
 
     Without ``RAY_ADDRESS`` a fresh Ray instance is started for this

@@ -54,7 +54,7 @@ from cmtouch.collect.episode import (
     env_config_json,
     make_env_config,
 )
-from cmtouch.collect.executors import RAY_LOCAL_ONLY_ENV, _InlineExecutor, _ProcessExecutor, _RayExecutor
+from cmtouch.collect.executors import RAY_LOCAL_ONLY_ENV, InlineExecutor, ProcessExecutor, RayExecutor
 from cmtouch.data import layout
 from cmtouch.data.manifest import (
     ConfigMismatchError,
@@ -86,11 +86,11 @@ _LOCK_NAME = ".collect.lock"
 
 def _make_executor(config: CollectConfig, policy: str, n_tasks: int):
     if config.executor == "ray":
-        return _RayExecutor(config, policy, config.workers)
+        return RayExecutor(config, policy, config.workers)
     workers = max(1, min(config.num_workers, n_tasks))
     if workers == 1:
-        return _InlineExecutor(config, policy)
-    return _ProcessExecutor(config, policy, workers)
+        return InlineExecutor(config, policy)
+    return ProcessExecutor(config, policy, workers)
 
 
 # --------------------------------------------------------------------------
