@@ -62,9 +62,11 @@ lint: install
 	$(VENV)/bin/ruff check cmtouch tests benchmarks
 	$(VENV)/bin/mypy
 
-# Lint, then the unit tests, the full object/pose sweep, the notebook checks.
+# Lint, then the unit tests, the full object/pose sweep, the notebook checks: TEST_JOBS test processes side by
+# side (pytest-xdist; a file's tests stay in one process, so its module fixtures are built once).
+TEST_JOBS ?= auto
 test: lint
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(TEST_JOBS) --dist loadfile
 
 # Under a minute: everything but the tests marked slow (the sweeps, the pipeline, the notebooks, the browser).
 test-fast: install

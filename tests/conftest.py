@@ -1,6 +1,14 @@
-"""Shared test settings: headless EGL rendering, a per-session cache dir."""
+"""Shared test settings: headless EGL rendering, a per-session cache dir, one compute thread per test process."""
 
 import os
+
+# `make test` runs two test processes side by side (pytest-xdist); two OpenMP threads each on 2 cores
+# spin against each other (docs/under_load.md: an encoder pass 20x slower beside two busy processes),
+# so every test process computes on one thread and idle OpenMP threads sleep.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("CMTOUCH_CACHE", os.path.join(os.path.dirname(os.path.dirname(__file__)), ".cache"))
