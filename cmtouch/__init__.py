@@ -6,6 +6,14 @@ data flow: ``sim`` → ``collect`` → ``data`` → ``models``/``objectives`` �
 ``train`` → ``evaluate`` → ``report``.
 """
 
+import os
+
+# Idle OpenMP threads sleep instead of spinning: beside other busy processes, spinning threads made
+# two-thread torch work 6-21x slower on 2 cores, sleeping ones at most 1.3x (docs/under_load.md).
+# OpenMP reads this when torch loads, so it holds where cmtouch is imported first; a value the user
+# set is kept.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 __version__ = "0.1.0"
 
 

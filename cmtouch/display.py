@@ -199,5 +199,5 @@ def setup() -> None:
     configure_progress()
     import warnings
 
-    # tqdm's "IProgress not found" (no ipywidgets) is the only warning a clean run used to print.
+    # tqdm's "IProgress not found" (no ipywidgets) is the only warning a clean run would print.
     warnings.filterwarnings("ignore", message="IProgress not found")

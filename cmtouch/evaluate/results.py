@@ -163,7 +163,7 @@ class EpisodeOutcomes:
 
 
 def read_episodes(*paths: str | os.PathLike[str]) -> EpisodeOutcomes:
-    """Reads ``write_episodes`` files (missing paths are skipped: results written before the sidecar existed).
+    """Reads ``write_episodes`` files (missing paths are skipped: a results CSV may have no episode sidecar).
 
     Raises:
       ValueError: a file that is not a per-episode sidecar (naming it).

@@ -260,7 +260,7 @@ def input_rules_table(results: pd.DataFrame, shots: Sequence[int] = SHOTS) -> Ta
 
     The headline rule standardises every encoder's inputs with the target
     task's label-free training statistics; "(source stats)" rows use the
-    pretraining set's, the rule before issue 18. Raw features need none.
+    pretraining set's, the rule that favours raw features. Raw features need none.
     """
     exps = [e for e in ("unseen", "cross") if (results["experiment"] == e).any()]
     have = results.loc[results["experiment"].isin(exps), "method"].unique().tolist()
