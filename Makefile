@@ -17,7 +17,7 @@ TORCH_VERSION := $(shell sed -n 's/^torch==\([0-9.]*\).*/\1/p' requirements.lock
 TORCH_INDEX := https://download.pytorch.org/whl/$(TORCH)
 # User values reach the commands through the environment ("$$PRESET"), never pasted into the shell
 # line: a path with spaces, quotes or ';' stays one argument, and no value runs as a command.
-export PRESET DRY_RUN COMPARE_ONLY KEEP
+export PRESET DRY_RUN COMPARE_ONLY KEEP JOBS
 
 # Keep Jupyter/matplotlib state inside the repo (no writes to $HOME).
 export JUPYTER_DATA_DIR := $(CURDIR)/.jupyter/data
@@ -71,8 +71,10 @@ test-fast: install
 	$(PY) -m pytest -m "not slow"
 
 # DRY_RUN=1: list each stage as cached or 'would run: <why>' without starting a kernel.
+# JOBS=N: cores for stages that run side by side (default: all; JOBS=1 runs one stage at a time).
 reproduce: install
-	$(PY) -m cmtouch.pipeline --preset "$$PRESET" $$(case "$$DRY_RUN" in (1|yes|true) echo --dry-run;; esac)
+	$(PY) -m cmtouch.pipeline --preset "$$PRESET" $$(case "$$DRY_RUN" in (1|yes|true) echo --dry-run;; esac) \
+	  $${JOBS:+--jobs "$$JOBS"}
 
 # Rerun PRESET into a temporary directory and compare its tables with the committed figures/$(PRESET)/
 # (tolerances: cmtouch/report/verify.py); exit 1 on a mismatch. COMPARE_ONLY=DIR compares an existing rerun;

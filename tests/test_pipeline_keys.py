@@ -46,6 +46,7 @@ def env(tmp_path, monkeypatch):
     presets.mkdir()
     (presets / "p.yaml").write_text(PRESET)
     monkeypatch.setattr(pipeline, "PRESETS", presets)
+    monkeypatch.setenv("CMTOUCH_JOBS", "1")  # `calls` in the preset's order (tests/test_pipeline_parallel.py: side by side)
     calls: list[str] = []
 
     def execute(src, out, parameters=None, **kw):

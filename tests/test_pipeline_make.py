@@ -47,6 +47,9 @@ def test_hostile_values_stay_single_arguments(checkout):
     assert make(d, fake, "verify", f"COMPARE_ONLY={run}", "KEEP=yes", "PRESET=smoke") == [
         ["-m", "cmtouch.report.verify", "--preset", "smoke", "--compare-only", run, "--keep"]]
     assert make(d, fake, "record", "PRESET=a b") == [["-m", "cmtouch.report.notebook_record", "--preset", "a b"]]
+    assert make(d, fake, "reproduce", "JOBS=1; touch X") == [
+        ["-m", "cmtouch.pipeline", "--preset", "small", "--jobs", "1; touch X"]]  # refused by the pipeline
+    assert make(d, fake, "reproduce", "JOBS=3") == [["-m", "cmtouch.pipeline", "--preset", "small", "--jobs", "3"]]
     assert make(d, fake, "reproduce") == [["-m", "cmtouch.pipeline", "--preset", "small"]]  # the defaults
     assert make(d, fake, "verify", "KEEP=0") == [["-m", "cmtouch.report.verify", "--preset", "small"]]
     assert not list(d.parent.rglob("X"))  # no value ran as a command

@@ -39,6 +39,13 @@ differ, reruns the stage. When a stage starts, its record is removed and a
 ``.stages/<name>.running`` marker written; the record comes back only when
 the stage succeeds, so an interrupted or failed rerun is never cached.
 
+Independent stages run side by side under a CPU budget (``--jobs N``,
+``CMTOUCH_JOBS``, ``make reproduce JOBS=N``; default ``os.cpu_count()``;
+1: one stage at a time in the preset's order): a stage starts when the
+stages it needs have succeeded and its cores (``workers`` × ``num_threads``)
+fit beside the running ones' (:mod:`cmtouch.pipeline.schedule`). Every
+progress line names its stage; ``--dry-run`` also shows the waves.
+
 One pipeline at a time writes a runs directory (``.pipeline.lock``; a second
 is refused with the holder's pid). SIGINT and SIGTERM end a run with one
 line, "interrupted; rerun to resume …", after killing the stage's kernel and
@@ -75,6 +82,16 @@ from cmtouch.pipeline.notebook import notebook_defaults, notebook_parameters
 from cmtouch.pipeline.outputs import OUTPUTS_FORMAT, snapshot, stage_outputs
 from cmtouch.pipeline.plan import StagePlan, plan
 from cmtouch.pipeline.preset import INJECTED, preset_names, preset_path, read_preset
+from cmtouch.pipeline.schedule import (
+    JOBS_ENV,
+    Windows,
+    check_jobs,
+    cpu_demand,
+    default_jobs,
+    run_schedule,
+    say,
+    waves,
+)
 from cmtouch.pipeline.stage import Context, PipelineError, Stage
 
 __all__ = [
@@ -126,8 +143,11 @@ def _writable(path: Path, what: str) -> None:
         raise PipelineError(f"cannot create {what} {path}: {err.strerror or err}") from err
 
 
-def execute_stage(ctx: Context, p: StagePlan, label: str) -> None:
+def execute_stage(ctx: Context, p: StagePlan, label: str, windows: Windows | None = None) -> None:
     """Runs one planned stage with papermill and writes its record.
+
+    ``windows``: the run's stage windows when stages run side by side (which of them may have written
+    what changed meanwhile: :func:`cmtouch.pipeline.outputs.stage_outputs`).
 
     Raises:
       PipelineError: a failing cell (naming the executed notebook), or a
@@ -136,13 +156,17 @@ def execute_stage(ctx: Context, p: StagePlan, label: str) -> None:
     import papermill as pm
 
     stage = p.stage
-    print(f"{label} {stage.name}: running {stage.notebook} ({'; '.join(p.reasons)})", flush=True)
+    say(f"{label} {stage.name}: running {stage.notebook} ({'; '.join(p.reasons)})")
     start = time.time()
     since_ns = _invalidate(p)
+    if windows is not None:
+        windows.begin(stage.name)
     before = snapshot(ctx)
     try:
+        # The kernel's working directory goes to nbclient (resources.metadata.path), not papermill's `cwd`,
+        # which would chdir the whole process under stages that run beside in threads.
         pm.execute_notebook(str(ctx.notebooks / stage.notebook), str(p.out), parameters=stage.parameters,
-                            kernel_name=KERNEL, cwd=str(ROOT), progress_bar=False,
+                            kernel_name=KERNEL, progress_bar=False, resources={"metadata": {"path": str(ROOT)}},
                             kernel_manager_class=socket_kernel_manager())
     except pm.PapermillExecutionError as err:
         raise PipelineError(f"stage {stage.name} failed; executed notebook: {p.out}\n{err}") from err
@@ -151,7 +175,10 @@ def execute_stage(ctx: Context, p: StagePlan, label: str) -> None:
         raise PipelineError(f"stage {stage.name}: {os_error_line(err)} (executed notebook: {p.out})") from err
     finally:
         stop_kernels()
-    outputs = stage_outputs(ctx, before, p.out, since_ns, p.claimed)
+        if windows is not None:
+            windows.end(stage.name)
+    beside = windows.others(stage.name) if windows is not None else None
+    outputs = stage_outputs(ctx, before, p.out, since_ns, p.claimed, frozenset(p.listed), beside)
     try:
         atomic_write_json(p.record, {"key": p.key, "components": p.components, "library_files": p.library_files,
                                      "seconds": round(time.time() - start, 1), "parameters": stage.parameters,
@@ -163,7 +190,7 @@ def execute_stage(ctx: Context, p: StagePlan, label: str) -> None:
         raise PipelineError(f"stage {stage.name}: cannot write its record {p.record}: {err.strerror or err}; "
                             f"{hint}") from err
     p.marker.unlink(missing_ok=True)
-    print(f"{label} {stage.name}: done in {time.time() - start:.0f} s", flush=True)
+    say(f"{label} {stage.name}: done in {time.time() - start:.0f} s")
 
 
 def _invalidate(p: StagePlan) -> int | None:
@@ -200,13 +227,15 @@ def dry_run(preset: str, runs_dir: Path | None = None, figures_dir: Path | None 
     file = sys.stdout if file is None else file
     for number, p in enumerate(plans, 1):
         print(f"[{preset} {number}/{len(plans)}] {p.stage.name}: {p.status}", file=file)
+    for i, wave in enumerate(waves(plans), 1):
+        print(f"[{preset}] wave {i}: {', '.join(wave)}", file=file)
     n = sum(not p.cached for p in plans)
     print(f"[{preset}] dry run: {n} of {len(plans)} stage(s) would run", file=file)
     return plans
 
 
 def run(preset: str, runs_dir: Path | None = None, figures_dir: Path | None = None, force: bool = False,
-        artifacts_dir: Path | None = None) -> list[str]:
+        artifacts_dir: Path | None = None, jobs: int | None = None) -> list[str]:
     """Runs (or skips) every stage of a preset.
 
     Args:
@@ -216,9 +245,11 @@ def run(preset: str, runs_dir: Path | None = None, figures_dir: Path | None = No
       force: rerun cached stages too.
       artifacts_dir: datasets, checkpoints, results (default
         ``artifacts/<preset>``, or ``$CMTOUCH_HOME/<preset>``).
+      jobs: the CPU budget (default ``$CMTOUCH_JOBS``, else ``os.cpu_count()``); 1 runs one stage at a
+        time, in the preset's order.
 
     Returns:
-      The names of the stages that were executed (not skipped).
+      The names of the stages that were executed (not skipped), in the preset's order.
 
     Raises:
       PipelineError: a bad preset, a failing cell (with the executed
@@ -226,29 +257,46 @@ def run(preset: str, runs_dir: Path | None = None, figures_dir: Path | None = No
     """
     from cmtouch.locks import DirectoryLock
 
+    budget = default_jobs() if jobs is None else check_jobs(jobs)
     ctx = make_context(preset, runs_dir, figures_dir, artifacts_dir)
     stages = load_preset(preset)  # a bad preset is refused before anything is created
     _writable(ctx.records, "the stage records directory")
     # One pipeline at a time in a runs directory (a second `make reproduce` is told the holder's pid).
     with DirectoryLock(ctx.runs_dir, name=".pipeline.lock", what="pipeline run"):
-        return _run_locked(ctx, stages, force)
+        return _run_locked(ctx, stages, force, budget)
 
 
-def _run_locked(ctx: Context, stages: list[Stage], force: bool) -> list[str]:
+def _run_locked(ctx: Context, stages: list[Stage], force: bool, budget: int = 1) -> list[str]:
     preset = ctx.preset
     plans = plan(ctx, stages, force)
     _writable(ctx.figures_dir, "the figures directory")
     for d in (ctx.runs_dir, ctx.records):
         remove_stale_temps(d)  # left by a pipeline killed mid-write
     remove_kernel_sockets()  # left by a pipeline killed with SIGKILL
+
+    def label(number: int) -> str:
+        return f"[{preset} {number}/{len(plans)}]"
+
     executed = []
-    for number, p in enumerate(plans, 1):
-        label = f"[{preset} {number}/{len(plans)}]"
-        if p.cached:
-            print(f"{label} {p.stage.name}: cached, skipped")
-            continue
-        execute_stage(ctx, p, label)
-        executed.append(p.stage.name)
+    if budget == 1:
+        for number, p in enumerate(plans, 1):
+            if p.cached:
+                print(f"{label(number)} {p.stage.name}: cached, skipped")
+                continue
+            execute_stage(ctx, p, label(number))
+            executed.append(p.stage.name)
+    else:
+        for number, p in enumerate(plans, 1):
+            if p.cached:
+                print(f"{label(number)} {p.stage.name}: cached, skipped")
+        if not all(p.cached for p in plans):
+            say(f"[{preset}] {budget} cores: stages run side by side where their needs and cores allow "
+                "(--jobs 1: one at a time)")
+        demands = {p.stage.name: cpu_demand(p.stage.parameters, notebook_defaults(ctx.notebooks / p.stage.notebook),
+                                            budget) for p in plans}
+        windows = Windows({p.stage.name: frozenset(p.listed) for p in plans})
+        executed = run_schedule(plans, budget, demands,
+                                lambda p, number: execute_stage(ctx, p, label(number), windows), label)
     if executed or not (ctx.figures_dir / "notebooks" / "index.md").is_file():
         # The readable record: the executed notebooks, cleaned, under figures/<preset>/notebooks/.
         from cmtouch.report.notebook_record import export_record
@@ -283,6 +331,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--figures-dir", type=Path)
     parser.add_argument("--artifacts-dir", type=Path)
     parser.add_argument("--force", action="store_true", help="rerun cached stages")
+    parser.add_argument("--jobs", metavar="N",
+                        help=f"CPU cores for stages that run side by side (default ${JOBS_ENV}, else all: "
+                             f"{os.cpu_count()}); 1: one stage at a time")
     parser.add_argument("--dry-run", action="store_true",
                         help="list each stage as cached or 'would run: <why>'; start no kernel, write nothing")
     args = parser.parse_args(argv)
@@ -304,7 +355,8 @@ def _main(args: argparse.Namespace) -> int:
         if args.dry_run:
             dry_run(args.preset, args.runs_dir, args.figures_dir, args.force, args.artifacts_dir)
         else:
-            run(args.preset, args.runs_dir, args.figures_dir, args.force, args.artifacts_dir)
+            jobs = check_jobs(args.jobs) if args.jobs is not None else None
+            run(args.preset, args.runs_dir, args.figures_dir, args.force, args.artifacts_dir, jobs)
     except PipelineError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import re
 import signal
@@ -17,9 +18,14 @@ from cmtouch.files import pid_alive
 
 #: Set by SIGINT / SIGTERM (see :func:`interruptible`): kernels are then killed, not asked to shut down.
 INTERRUPTED: list[int] = []
-#: Kernel managers of this process whose kernels may still run (see :func:`stop_kernels`).
-_KERNEL_MANAGERS: list[Any] = []
-_SOCKET_RE = re.compile(r"^cmtouch-kernel-(?P<pid>\d+)-\d+$")
+#: Kernel managers of this process whose kernels may still run, each with the thread that started it
+#: (see :func:`stop_kernels`): stages that run side by side in threads stop only their own kernel.
+_KERNEL_MANAGERS: list[tuple[int, Any]] = []
+_KERNEL_MANAGERS_LOCK = threading.Lock()
+#: One socket prefix per kernel: jupyter_client picks ipc "ports" as the first free ``<ip>-<n>`` names,
+#: which two kernels starting at once in one process would both pick (the kernel creates them later).
+_KERNEL_NUMBER = itertools.count()
+_SOCKET_RE = re.compile(r"^cmtouch-kernel-(?P<pid>\d+)(-k\d+)?-\d+$")
 
 
 def socket_kernel_manager() -> type:
@@ -37,9 +43,16 @@ def socket_kernel_manager() -> type:
     class SocketKernelManager(AsyncKernelManager):
         def __init__(self, **kwargs: Any) -> None:
             kwargs.setdefault("transport", "ipc")
-            kwargs.setdefault("ip", os.path.join(tempfile.gettempdir(), f"cmtouch-kernel-{os.getpid()}"))
+            kwargs.setdefault("ip", os.path.join(tempfile.gettempdir(),
+                                                 f"cmtouch-kernel-{os.getpid()}-k{next(_KERNEL_NUMBER)}"))
             super().__init__(**kwargs)
-            _KERNEL_MANAGERS.append(self)
+            with _KERNEL_MANAGERS_LOCK:
+                _KERNEL_MANAGERS.append((threading.get_ident(), self))
+
+        async def start_kernel(self, **kw: Any) -> None:  # type: ignore[override]
+            if INTERRUPTED:  # a stage thread that reaches its start after the interrupt killed every kernel
+                raise RuntimeError("interrupted: no kernel starts")
+            await super().start_kernel(**kw)
 
         async def shutdown_kernel(self, now: bool = False, restart: bool = False) -> None:  # type: ignore[override]
             await super().shutdown_kernel(now=now or bool(INTERRUPTED), restart=restart)
@@ -47,11 +60,15 @@ def socket_kernel_manager() -> type:
     return SocketKernelManager
 
 
-def stop_kernels() -> None:
-    """Kills the kernels this process started that still run and removes their files (connection file,
-    sockets): after a stage, and above all after an interrupt, which may leave papermill no time to."""
-    while _KERNEL_MANAGERS:
-        km = _KERNEL_MANAGERS.pop()
+def stop_kernels(every_thread: bool = False) -> None:
+    """Kills the kernels that this thread (``every_thread``: this process) started and that still run, and
+    removes their files (connection file, sockets): after a stage, and above all after an interrupt, which
+    may leave papermill no time to."""
+    me = threading.get_ident()
+    with _KERNEL_MANAGERS_LOCK:
+        mine = [km for owner, km in _KERNEL_MANAGERS if every_thread or owner == me]
+        _KERNEL_MANAGERS[:] = [(owner, km) for owner, km in _KERNEL_MANAGERS if not (every_thread or owner == me)]
+    for km in mine:
         proc = getattr(getattr(km, "provisioner", None), "process", None)
         if proc is not None and proc.poll() is None:
             proc.kill()
@@ -64,16 +81,18 @@ def stop_kernels() -> None:
 
 
 def remove_kernel_sockets() -> list[Path]:
-    """Removes the kernel socket files (``cmtouch-kernel-<pid>-<n>`` in the temporary directory) of this
-    process, and those of pipelines that are not alive (killed with SIGKILL); returns what it removed.
+    """Removes the kernel socket files (``cmtouch-kernel-<pid>-k<kernel>-<n>`` in the temporary directory)
+    of this process that no live kernel of it uses, and those of pipelines that are not alive (killed with SIGKILL); returns what it removed.
 
     Another pipeline's socket is removed only when its pid is gone and nothing listens on it (a pid
     namespace that shares the temporary directory hides live pids)."""
     removed = []
     tmp = Path(tempfile.gettempdir())
+    with _KERNEL_MANAGERS_LOCK:
+        live = {str(getattr(km, "ip", "")) for _, km in _KERNEL_MANAGERS}  # another thread's running stage
     for path in tmp.glob("cmtouch-kernel-*-*"):
         m = _SOCKET_RE.match(path.name)
-        if m is None:
+        if m is None or str(path).rpartition("-")[0] in live:
             continue
         pid = int(m["pid"])
         try:

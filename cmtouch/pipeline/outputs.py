@@ -129,7 +129,8 @@ def latest_claims(records: dict[str, dict | None]) -> dict[str, str]:
 
 
 def stage_outputs(ctx: Context, before: dict[str, tuple[int, int]], out: Path, since_ns: int | None = None,
-                  claimed: frozenset[str] = frozenset()) -> dict[str, dict[str, Any]]:
+                  claimed: frozenset[str] = frozenset(), own: frozenset[str] = frozenset(),
+                  beside: list[tuple[int, int | None, frozenset[str]]] | None = None) -> dict[str, dict[str, Any]]:
     """The outputs of a stage that just succeeded, with their digests.
 
     Args:
@@ -139,6 +140,11 @@ def stage_outputs(ctx: Context, before: dict[str, tuple[int, int]], out: Path, s
       since_ns: when an earlier attempt of the stage started that did not finish: files changed since then
         count too (its shards, its checkpoints), unless another stage's record lists them.
       claimed: output keys other stages' records list.
+      own: output keys this stage's earlier record listed.
+      beside: (start, end or None, the outputs their earlier records listed) of the stages that ran beside
+        it in this run (:class:`cmtouch.pipeline.schedule.Windows`). A file that changed while one of them
+        ran, that its record listed and this stage's did not, is its, not this stage's; any other changed
+        file is listed by every stage that ran while it changed (a rerun too many, never a stale cache).
 
     Returns:
       Output key → digest.
@@ -151,7 +157,16 @@ def stage_outputs(ctx: Context, before: dict[str, tuple[int, int]], out: Path, s
     found = {}
     for key in sorted(keys):
         try:
-            found[key] = _digest(_output_path(ctx, key))
+            digest = _digest(_output_path(ctx, key))
         except FileNotFoundError:
             continue  # removed again by the stage itself
+        if key not in own and _theirs(key, digest["mtime_ns"], beside or []):
+            continue
+        found[key] = digest
     return found
+
+
+def _theirs(key: str, mtime_ns: int, beside: list[tuple[int, int | None, frozenset[str]]]) -> bool:
+    """Whether a stage that ran beside, and whose earlier record lists ``key``, ran when it changed."""
+    return any(key in listed and start - _MTIME_SLACK_NS <= mtime_ns <= (end or mtime_ns) + _MTIME_SLACK_NS
+               for start, end, listed in beside)

@@ -28,6 +28,7 @@ class StagePlan:
       record: the stage record's path.
       library_files: the library's per-file hashes (shared by the plans of one call).
       claimed: output keys that other stages' records list (not this stage's to claim by time alone).
+      listed: output key → its digest (sha256, or link target) in this stage's record, however old.
     """
 
     stage: Stage
@@ -39,6 +40,7 @@ class StagePlan:
     record: Path
     library_files: dict[str, str] = field(default_factory=dict, repr=False)
     claimed: frozenset[str] = field(default_factory=frozenset, repr=False)
+    listed: dict[str, str] = field(default_factory=dict, repr=False)
 
     @property
     def marker(self) -> Path:
@@ -48,6 +50,14 @@ class StagePlan:
     @property
     def status(self) -> str:
         return "cached" if self.cached else "would run: " + "; ".join(self.reasons)
+
+
+def listed_outputs(record: dict | None) -> dict[str, str]:
+    """Output key → digest (sha256, or link target) of the outputs ``record`` lists."""
+    outputs = record.get("outputs") if record else None
+    if not isinstance(outputs, dict):
+        return {}
+    return {key: str(d.get("sha256", d.get("link", ""))) if isinstance(d, dict) else "" for key, d in outputs.items()}
 
 
 def injected_parameters(ctx: Context) -> dict[str, str]:
@@ -80,5 +90,6 @@ def plan(ctx: Context, stages: list[Stage], force: bool = False) -> list[StagePl
         if force:
             reasons = ["forced (--force)"] + reasons
         claimed = frozenset(k for k, owner in latest.items() if owner != stage.name)
-        out_plans.append(StagePlan(full, key, components, not reasons, reasons, out, record_path, files, claimed))
+        out_plans.append(StagePlan(full, key, components, not reasons, reasons, out, record_path, files, claimed,
+                                   listed_outputs(record)))
     return out_plans
