@@ -240,3 +240,71 @@ def test_a_bad_jobs_value_is_one_line_and_dry_run_shows_the_waves(tmp_path, fake
     assert pipeline.main(args + ["--dry-run"]) == 0
     out = capsys.readouterr().out
     assert "[p] wave 1: a, b\n[p] wave 2: c\n" in out
+
+
+TWO_SLEEPERS = '''
+import sys
+from pathlib import Path
+
+import nbformat
+
+from cmtouch import pipeline
+
+d = Path(sys.argv[1])
+notebooks, presets = d / "notebooks", d / "presets"
+notebooks.mkdir()
+presets.mkdir()
+nb = nbformat.v4.new_notebook(metadata={"kernelspec": {"name": "cmtouch", "language": "python",
+                                                       "display_name": "Python (cmtouch)"}})
+nb.cells = [nbformat.v4.new_code_cell("started = ''\\nnum_threads = 0", metadata={"tags": ["parameters"]}),
+            nbformat.v4.new_code_cell(
+                "import os, time\\nfrom pathlib import Path\\nfrom ipykernel.connect import get_connection_file\\n"
+                "Path(started + '.tmp').write_text(f'{os.getpid()} {get_connection_file()}')\\n"
+                "os.replace(started + '.tmp', started)\\ntime.sleep(120)")]
+nbformat.write(nb, notebooks / "sleeper.ipynb")
+(presets / "p.yaml").write_text("stages:\\n" + "".join(
+    f"  - name: sleeper-{i}\\n    notebook: sleeper.ipynb\\n    parameters: {{started: '{d / str(i)}', num_threads: 1}}\\n"
+    for i in (1, 2)))
+pipeline.NOTEBOOKS, pipeline.PRESETS = notebooks, presets
+sys.exit(pipeline.main(["--preset", "p", "--runs-dir", str(d / "runs"), "--figures-dir", str(d / "fig"),
+                        "--artifacts-dir", str(d / "art"), "--jobs", "2"]))
+'''
+
+
+@pytest.mark.slow  # two kernels started and killed
+def test_sigterm_kills_every_kernel_that_runs_side_by_side_in_one_line(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import tempfile
+
+    root = Path(__file__).resolve().parent.parent
+    (tmp_path / "two.py").write_text(TWO_SLEEPERS)
+    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, str(tmp_path / "two.py"), str(tmp_path)], cwd=root, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    started = [tmp_path / "1", tmp_path / "2"]
+    try:
+        deadline = time.monotonic() + 600  # kernels start in seconds; a starved CPU takes minutes
+        while not all(p.exists() for p in started) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert all(p.exists() for p in started), proc.communicate(timeout=60)  # both run at once
+        kernels = [p.read_text().split(" ", 1) for p in started]
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 128 + signal.SIGTERM
+    assert err == "interrupted; rerun to resume at the first stage without a record\n", err
+    for pid, connection_file in kernels:
+        gone = time.monotonic() + 60
+        while Path(f"/proc/{pid}").exists() and time.monotonic() < gone:
+            time.sleep(0.1)
+        assert not Path(f"/proc/{pid}").exists(), "a kernel outlived the pipeline"
+        assert not Path(connection_file).exists()
+    assert not list(Path(tempfile.gettempdir()).glob(f"cmtouch-kernel-{proc.pid}-*"))
+    records = tmp_path / "runs" / ".stages"
+    assert not list(records.glob("*.json")) and len(list(records.glob("*.running"))) == 2

@@ -194,7 +194,11 @@ def run_schedule(plans: list[StagePlan], budget: int, demands: dict[str, int],
         quiet = logging.getLogger("papermill")
         disabled, quiet.disabled = quiet.disabled, True
         try:
-            stop_kernels(every_thread=True)
+            while running:  # again each second: a kernel may have started as the signal came
+                stop_kernels(every_thread=True)
+                finished, _ = wait(running, timeout=1.0)
+                for future in finished:
+                    running.pop(future)
             pool.shutdown(wait=True, cancel_futures=True)
         finally:
             quiet.disabled = disabled
