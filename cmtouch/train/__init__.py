@@ -1,7 +1,7 @@
 """Cross-modal pretraining of a touch encoder: the loop, its batches, checkpoints and ``cmtouch pretrain``.
 
 The modules, from the bottom up: ``config`` (:class:`PretrainConfig`, the one declaration of a run),
-``batches`` (episodes, the batch of a step, the prefetch thread), ``model`` (what a run trains),
+``batches`` (episodes, in memory or with their frames in the frame cache, the batch of a step, the prefetch ring), ``model`` (what a run trains),
 ``checkpoint`` (format, save / load / list, RNG state, ``load_encoder``, compatibility: what
 ``evaluate/`` reads), ``curves`` (the loss CSV and its plot), ``rundir`` (the run directory's lock and
 move-aside), ``distributed`` (device, precision, the torchrun process group), ``loop``
@@ -11,6 +11,7 @@ move-aside), ``distributed`` (device, precision, the torchrun process group), ``
 from cmtouch.train.batches import (
     EpisodeBatches,
     HostBatch,
+    cached_train_episodes,
     derangement,
     load_train_episodes,
     pair_generator,
@@ -34,7 +35,7 @@ from cmtouch.train.model import CrossModalModel
 
 __all__ = [
     "CHECKPOINT_FORMAT", "TRAINING_CODE", "CrossModalModel", "DistInfo", "DivergedError", "EpisodeBatches", "HostBatch",
-    "PretrainConfig", "Run", "checkpoint_path", "derangement", "init_distributed", "list_checkpoints",
+    "PretrainConfig", "Run", "cached_train_episodes", "checkpoint_path", "derangement", "init_distributed", "list_checkpoints",
     "load_checkpoint", "load_encoder", "load_train_episodes", "main", "pair_generator", "plot_loss_curve",
     "prefetched", "pretrain", "read_loss_csv", "resolve_precision", "run_identity", "write_loss_csv",
 ]

@@ -69,6 +69,11 @@ class PretrainConfig:
                         choices=PRECISIONS)
     num_threads: int = _f(0, "torch intra-op threads (0: torch's default)")
     prefetch: int = _f(2, "batches assembled ahead by a background thread (0: inline)")
+    frame_cache: str | None = _f(None, "directory of the data's frame cache, the decoded frames on disk, built once and "
+                                       "shared by every rank and run (None: <data_dir>/.frame-cache)")
+    deterministic: bool = _f(False, "deterministic kernels: torch.use_deterministic_algorithms, cuDNN's autotuner off, "
+                                    "CUBLAS_WORKSPACE_CONFIG=:4096:8 (a CUDA run repeats itself bit for bit on the "
+                                    "same GPU and software, somewhat slower; the CPU path is deterministic already)")
     shuffled_pairs: bool = _f(False, "control: each window's frames come from another episode (a fixed derangement "
                                      "of the episodes, same steps), so touch and vision are no longer paired")
 

@@ -115,27 +115,57 @@ class Placement:
 @contextlib.contextmanager
 def placed(config: PretrainConfig, distributed: bool | None) -> Iterator[Placement]:
     """Resolves the device, joins the process group (``distributed``: see :func:`init_distributed`) and sets the
-    torch threads; leaves the group again, if it was joined here, however the block ends."""
-    device = resolve_device(config, int(os.environ.get("LOCAL_RANK", "0")))
-    dist_info = init_distributed(distributed, device.type)
-    if device.type == "cuda":
-        torch.cuda.set_device(device)
-    configure_cpu(config.num_threads)
+    torch threads (and, with ``config.deterministic``, :func:`deterministic_kernels`); leaves the group again, if
+    it was joined here, and restores the kernel settings, however the block ends."""
+    with deterministic_kernels(config.deterministic):
+        device = resolve_device(config, int(os.environ.get("LOCAL_RANK", "0")))
+        if config.deterministic:
+            torch.backends.cudnn.benchmark = False  # after tune_cuda: the autotuner picks kernels by timing
+        dist_info = init_distributed(distributed, device.type)
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+        configure_cpu(config.num_threads)
+        try:
+            yield Placement(device, dist_info)
+        finally:
+            if dist_info.initialized_here:
+                import torch.distributed as dist
+
+                dist.destroy_process_group()
+
+
+@contextlib.contextmanager
+def deterministic_kernels(on: bool) -> Iterator[None]:
+    """With ``on``: deterministic kernels only (``torch.use_deterministic_algorithms``; an op without one raises),
+    cuDNN deterministic and its autotuner off, and ``CUBLAS_WORKSPACE_CONFIG=:4096:8`` (which cuBLAS reads when
+    CUDA initialises, so it is set first; a value already in the environment is kept). Everything is restored
+    afterwards except the environment variable, which a CUDA context that started meanwhile has already read."""
+    if not on:
+        yield
+        return
+    saved = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
+             torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark)
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.use_deterministic_algorithms(True)
+    torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = True, False
     try:
-        yield Placement(device, dist_info)
+        yield
     finally:
-        if dist_info.initialized_here:
-            import torch.distributed as dist
-
-            dist.destroy_process_group()
+        torch.use_deterministic_algorithms(saved[0], warn_only=saved[1])
+        torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = saved[2], saved[3]
 
 
-def data_parallel(model: nn.Module, device: torch.device, dist_info: DistInfo) -> nn.Module:
-    """``model`` wrapped in DistributedDataParallel when this process is in a process group, else itself."""
+def data_parallel(model: nn.Module, dist_info: DistInfo) -> nn.Module:
+    """``model`` wrapped in DistributedDataParallel when this process is in a process group, else itself.
+
+    ``device_ids`` stays None on a GPU too (allowed for a single-device module): with it, DDP would copy every
+    tensor input to the GPU, ``v_steps`` included, which must stay on the host (the objectives sample pairs and
+    check indices there without a device sync). The loop moves touch and frames itself (``Run.optimize``).
+    """
     if dist_info.world_size > 1 or dist_info.initialized_here:
         from torch.nn.parallel import DistributedDataParallel
 
-        return DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+        return DistributedDataParallel(model, device_ids=None)
     return model
 
 

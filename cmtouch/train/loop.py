@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from cmtouch.models.touch import Normalizer
-from cmtouch.train.batches import EpisodeBatches, HostBatch, batch_source, pair_generator, prefetched
+from cmtouch.train.batches import EpisodeBatches, HostBatch, batch_source, pair_generator, prefetched, training_episodes
 from cmtouch.train.checkpoint import (
     TrainingState,
     check_compatible,
@@ -54,7 +54,8 @@ def pretrain(
 
     Args:
       config: the run.
-      episodes: training episodes in memory; None reads ``config.data_dir`` with ``load_train_episodes``.
+      episodes: training episodes in memory; None reads ``config.data_dir``'s train split with its frames in
+        the dataset's frame cache (``cached_train_episodes``; built on first use, host memory bounded).
         Either way, only pass the train split: the touch normaliser's stats come from these episodes.
       resume: continue from the newest checkpoint in ``out_dir`` (a run whose final checkpoint exists
         returns at once); False starts over (the old run is moved aside).
@@ -73,8 +74,11 @@ def pretrain(
     with locked_run_dir(config, resume=resume, on_config_change=on_config_change, verify=verify) as run_dir:
         if run_dir.finished:
             return run_dir.final
+        # The frame cache is opened (the first rank to get here builds it; the others wait for it) before the
+        # process group is joined, so that no rank waits in a collective while one decodes the data.
+        run_episodes = training_episodes(config, episodes, verify)
         with placed(config, distributed) as placement:  # device, process group, torch threads
-            source = batch_source(config, episodes, placement.dist.rank, verify)
+            source = batch_source(config, run_episodes, placement.dist.rank)
             run = Run(config, run_dir.path, run_dir.identity, placement.device, placement.dist)
             state = run.restore(source, run_dir.latest)
             model = run.prepare(state)  # DDP in a process group, train mode, the step-0 checkpoint
@@ -156,7 +160,7 @@ class Run:
         """The module to train: ``state.model`` (under DDP in a process group) in train mode. A fresh run
         that keeps step 0 checkpoints the untrained encoder first: the compute curve's step 0 (the frozen
         random baseline, the same init)."""
-        model = data_parallel(state.model, self.device, self.dist_info)
+        model = data_parallel(state.model, self.dist_info)
         state.model.train()
         if state.step == 0 and 0 in self.config.keep_steps:
             self.save(state, 0)
@@ -183,7 +187,7 @@ class Run:
           DivergedError: Adam's update does not fit the weights' float32 (10 × lr at step 1, say).
         """
         touch = batch.touch.to(self.device, non_blocking=True)
-        v_steps = batch.v_steps  # stays on the host: pair sampling and index checks run there, no device syncs
+        v_steps = batch.v_steps  # stays on the host (DDP is told no device_ids): pairs and index checks run there, no syncs
         frames = batch.frames.to(self.device, non_blocking=True)
         with self._autocast:
             loss = model(touch, v_steps, frames, pair_generator(self.config.seed, self.dist_info.rank, step))

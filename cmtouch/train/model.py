@@ -34,7 +34,8 @@ class CrossModalModel(nn.Module):
         )
 
     def forward(self, touch: torch.Tensor, v_steps: torch.Tensor, frames: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Loss of one batch (tensors already on the model's device)."""
+        """Loss of one batch: ``touch`` and ``frames`` on the model's device, ``v_steps`` on the host (where the
+        objectives sample pairs and check indices without a device sync; ``data_parallel`` keeps DDP from moving it)."""
         x = self.touch(self.normalizer(touch))
         v = self.vision(frames) if self.vision is not None else None
         batch = LatentBatch(x=x, v_steps=v_steps, v=v, frames=frames if self.objective.uses_frames else None)
