@@ -89,11 +89,13 @@ def test_pretrain_cli_requires_what_and_where(missing: str, capsys: pytest.Captu
 def test_pretrain_cli_keeps_its_spellings_and_parses_every_kind() -> None:
     argv = ["--objective", "CM-GEN", "--steps", "5", "--out", "o", "--data", "d", "--batch", "2", "--threads", "1",
             "--classes", "0,1", "2", "--keep-steps", "0", "5", "--precision", "auto", "--no-channels-last",
-            "--shuffled-pairs", "--lr", "3e-4", "--touch-hidden", "32,16", "--latent-dim", "16"]
+            "--shuffled-pairs", "--lr", "3e-4", "--touch-hidden", "32,16", "--latent-dim", "16", "--deterministic",
+            "--frame-cache", "fc"]
     config = PretrainConfig(**config_values(PretrainConfig, pretrain_cli.parser().parse_args(argv)))
     assert config == PretrainConfig(objective="gen", steps=5, out_dir="o", data_dir="d", batch_size=2, num_threads=1,
                                     classes=(0, 1, 2), keep_steps=(0, 5), precision="auto", channels_last=False,
-                                    shuffled_pairs=True, lr=3e-4, touch_hidden=(32, 16), latent_dim=16)
+                                    shuffled_pairs=True, lr=3e-4, touch_hidden=(32, 16), latent_dim=16,
+                                    deterministic=True, frame_cache="fc")
     long = ["--objective", "l3", "--steps", "5", "--out-dir", "o", "--data-dir", "d", "--batch-size", "4",
             "--num-threads", "2"]
     args = pretrain_cli.parser().parse_args(long)
