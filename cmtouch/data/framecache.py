@@ -158,7 +158,7 @@ class FrameCache:
         cuts = np.flatnonzero(np.diff(rows) != 1) + 1
         starts, ends = np.concatenate(([0], cuts)).tolist(), np.concatenate((cuts, [len(rows)])).tolist()
         for a, b in zip(starts, ends):
-            view = memoryview(out[a:b]).cast("B")
+            view = out[a:b].data.cast("B")
             _pread_exactly(self._fd, view, int(rows[a]) * self._frame_bytes, self.directory)
 
 
@@ -226,7 +226,7 @@ def build_frame_cache(episodes: Iterable[Mapping[str, Any]], final: str | os.Pat
     try:
         index = _write_frames(episodes, tmp / FRAMES_NAME)
         with open(tmp / INDEX_NAME, "xb") as f:
-            np.savez(f, **index)
+            np.savez(f, **index)  # type: ignore[arg-type]  # numpy's stub types **kwds as allow_pickle
             f.flush()
             os.fsync(f.fileno())
         try:
@@ -256,7 +256,7 @@ def _write_frames(episodes: Iterable[Mapping[str, Any]], path: Path) -> dict[str
             if shape is not None and cam.shape[1:] != shape:
                 raise ValueError(f"frame cache: episode {i} has frames {cam.shape[1:]}, the others {shape}")
             shape = cam.shape[1:]
-            f.write(memoryview(cam).cast("B"))
+            f.write(cam.data.cast("B"))
             offsets.append(offsets[-1] + cam.shape[0])
             for k in CACHED_KEYS:
                 arrays[k].append(np.asarray(ep[k]))
