@@ -219,3 +219,18 @@ def test_ddp_on_a_gpu_leaves_v_steps_on_the_host(monkeypatch: pytest.MonkeyPatch
     finally:
         dist.destroy_process_group()
     assert seen == [torch.device("cpu")]
+
+
+@pytest.mark.parametrize("max_span", [1024, 2])
+def test_read_rows_equals_indexing_the_mapped_frames(tmp_path: Path, max_span: int,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """One read straight into place, one read of the span and a gather, or (rows spread wider) one read a run."""
+    from cmtouch.data import framecache
+
+    monkeypatch.setattr(framecache, "MAX_SPAN", max_span)
+    cache = FrameCache(build_frame_cache(synthetic_paired_episodes(2, 12, seed=0, image_size=8), tmp_path / "f"))
+    for rows in ([3, 4, 5], [0, 2, 3, 9], [13, 14, 20, 23], [7]):
+        rows_ = np.array(rows)
+        out = np.empty((len(rows_), 8, 8, 3), np.uint8)
+        cache.read_rows(out, rows_)
+        np.testing.assert_array_equal(out, np.asarray(cache.frames)[rows_])

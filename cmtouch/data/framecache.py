@@ -19,8 +19,8 @@ Episodes read from a cache (:meth:`FrameCache.episodes`) hold their touch arrays
 frames as a :class:`CachedCamera`: a window of the file that copies only the frames asked for, with
 ``pread`` into the caller's buffer. Reading through the mapping would do as well but counts every
 touched page in the process's resident set (file-backed, reclaimable, yet shown as RSS) until the
-kernel drops it; ``pread`` copies from the page cache, which every rank shares, straight into the
-loader's (pinned) buffer, one system call per run of consecutive steps.
+kernel drops it; ``pread`` copies from the page cache, which every rank shares, into the loader's
+(pinned) buffer, one sequential read per window (:meth:`FrameCache.read_rows`).
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ import hashlib
 import json
 import os
 import shutil
+import threading
 import time
 import weakref
 from collections.abc import Iterable, Iterator, Mapping
@@ -49,6 +50,8 @@ __all__ = ["CACHE_FORMAT", "CachedCamera", "FrameCache", "build_frame_cache", "c
 
 CACHE_FORMAT = "cmtouch.framecache/1"
 FRAMES_NAME, INDEX_NAME = "frames.u8", "index.npz"
+#: The most frames one read spans (12 MB of 64×64 frames); rows spread wider are read run by run.
+MAX_SPAN = 1024
 # The arrays a training episode needs besides its frames (what ``load_train_episodes`` decodes).
 CACHED_KEYS: tuple[str, ...] = TOUCH_INPUT_KEYS
 
@@ -126,6 +129,7 @@ class FrameCache:
         self._fd = os.open(path, os.O_RDONLY)
         weakref.finalize(self, os.close, self._fd)
         self._frame_bytes = int(np.prod(self.frame_shape))
+        self._local = threading.local()
 
     def __len__(self) -> int:
         return len(self.offsets) - 1
@@ -149,17 +153,35 @@ class FrameCache:
         return out
 
     def read_rows(self, out: np.ndarray, rows: np.ndarray) -> None:
-        """Copies ``frames[rows]`` into ``out`` (C-contiguous uint8), one ``pread`` per run of consecutive rows."""
+        """Copies ``frames[rows]`` into ``out`` (C-contiguous uint8) with one ``pread`` where the rows span at most
+        :data:`MAX_SPAN` frames: consecutive rows straight into ``out``, others (K < T vision steps) as their whole
+        span into a per-thread scratch buffer and gathered from there. One sequential read instead of K small
+        ones is what a cold page cache needs (a random read costs the disk's latency), and about as fast warm."""
         if not out.flags.c_contiguous or out.dtype != np.uint8 or out.shape != (len(rows), *self.frame_shape):
             raise ValueError(f"read_rows: out must be C-contiguous uint8 {(len(rows), *self.frame_shape)}, "
                              f"got {out.dtype} {out.shape}")
         if len(rows) == 0:
             return
-        cuts = np.flatnonzero(np.diff(rows) != 1) + 1
-        starts, ends = np.concatenate(([0], cuts)).tolist(), np.concatenate((cuts, [len(rows)])).tolist()
-        for a, b in zip(starts, ends):
-            view = out[a:b].data.cast("B")
-            _pread_exactly(self._fd, view, int(rows[a]) * self._frame_bytes, self.directory)
+        lo, hi = int(rows.min()), int(rows.max()) + 1
+        if hi - lo == len(rows) and bool(np.all(np.diff(rows) == 1)):
+            _pread_exactly(self._fd, out.data.cast("B"), lo * self._frame_bytes, self.directory)
+        elif hi - lo <= MAX_SPAN:
+            span = self._scratch(hi - lo)
+            _pread_exactly(self._fd, span.data.cast("B"), lo * self._frame_bytes, self.directory)
+            np.take(span, rows - lo, axis=0, out=out, mode="clip")  # "clip" writes out unbuffered; rows are in the span
+        else:
+            cuts = np.flatnonzero(np.diff(rows) != 1) + 1
+            starts, ends = np.concatenate(([0], cuts)).tolist(), np.concatenate((cuts, [len(rows)])).tolist()
+            for a, b in zip(starts, ends):
+                _pread_exactly(self._fd, out[a:b].data.cast("B"), int(rows[a]) * self._frame_bytes, self.directory)
+
+    def _scratch(self, n: int) -> np.ndarray:
+        """This thread's scratch buffer of at least ``n`` frames (grown, never shrunk), its first ``n``."""
+        buf = getattr(self._local, "span", None)
+        if buf is None or len(buf) < n:
+            buf = np.empty((n, *self.frame_shape), np.uint8)
+            self._local.span = buf
+        return buf[:n]
 
 
 def _pread_exactly(fd: int, view: memoryview, offset: int, where: Path) -> None:
