@@ -115,7 +115,7 @@ def pretrain_runs(
       Run → the path of its checkpoint at its final step.
     """
     from cmtouch.data import objects
-    from cmtouch.train import checkpoint_path, load_train_episodes, pretrain
+    from cmtouch.train import pretrain
 
     checkpoints: dict[Run, Path] = {}
     configs: dict[Run, PretrainConfig] = {}
@@ -131,36 +131,25 @@ def pretrain_runs(
         order = sorted(runs, key=lambda r: (-configs[r].steps, r[0] != "props", r))
         paths = train_side_by_side([configs[r] for r in order], workers, report)
         return {run: paths[configs[run].out_dir] for run in runs}
-    for dataset in dict.fromkeys(ds for ds, _, _ in runs):
-        loaded = None  # the dataset's train episodes, read once for all its runs (and only if needed)
-        for run in [r for r in runs if r[0] == dataset]:
-            config = configs[run]
-            if config.data_dir is None:
-                from cmtouch.data.synthetic import synthetic_paired_episodes
+    for run in runs:
+        config = configs[run]
+        loaded = None  # a dataset run streams its frames from the dataset's frame cache (built once, shared)
+        if config.data_dir is None:
+            from cmtouch.data.synthetic import synthetic_paired_episodes
 
-                loaded = synthetic_paired_episodes(synthetic_episodes, recipe.seq_len, run[2],
-                                                   image_size=recipe.image_size)
-            elif loaded is None and not checkpoint_path(config.out_dir, config.steps).is_file():
-                loaded = load_train_episodes(config.data_dir, None, config.test_per_class, config.split_seed)
-            checkpoints[run] = pretrain(config, loaded, on_config_change="replace")
+            loaded = synthetic_paired_episodes(synthetic_episodes, recipe.seq_len, run[2], image_size=recipe.image_size)
+        checkpoints[run] = pretrain(config, loaded, on_config_change="replace")
     return checkpoints
-
-
-_EPISODES: dict[str, list[dict[str, Any]]] = {}  # per worker process: one dataset's training episodes, read once
 
 
 def _train_one(config_dict: dict[str, Any]) -> tuple[str, float]:
     """A worker's job: (resume and) finish one run; returns its final checkpoint and the seconds it took."""
-    from cmtouch.train import PretrainConfig, checkpoint_path, load_train_episodes, pretrain
+    from cmtouch.train import PretrainConfig, pretrain
 
     config = PretrainConfig.from_dict(config_dict)
     start = time.perf_counter()
-    if not checkpoint_path(config.out_dir, config.steps).is_file() and config.data_dir not in _EPISODES:
-        assert config.data_dir is not None
-        _EPISODES.clear()  # one dataset in memory at a time
-        _EPISODES[config.data_dir] = load_train_episodes(config.data_dir, None, config.test_per_class,
-                                                         config.split_seed)
-    final = pretrain(config, _EPISODES.get(str(config.data_dir)), progress=False, on_config_change="replace")
+    # Frames from the dataset's frame cache: every process and run shares one decoded copy on disk.
+    final = pretrain(config, None, progress=False, on_config_change="replace")
     return str(final), time.perf_counter() - start
 
 
