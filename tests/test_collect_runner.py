@@ -300,7 +300,7 @@ def test_worker_episode_is_independent_of_history():
 
 
 @pytest.mark.slow  # starts a local Ray cluster when ray is installed (~11 s)
-def test_ray_executor_matches_local(reference, tmp_path):
+def test_ray_executor_matches_local(reference, tmp_path, one_ray_at_a_time):
     pytest.importorskip("ray")
     collect(CollectConfig(**TINY, workers=2, executor="ray"), tmp_path, progress=False)
     assert _shas(str(tmp_path)) == _shas(reference)

@@ -86,7 +86,7 @@ def local_shards(tmp_path_factory) -> dict[str, str]:
 # -- Ray ---------------------------------------------------------------------------
 
 
-def test_ray_private_instance_is_loopback_with_token(local_shards, tmp_path, monkeypatch):
+def test_ray_private_instance_is_loopback_with_token(local_shards, tmp_path, monkeypatch, one_ray_at_a_time):
     pytest.importorskip("ray")
     import psutil
 
@@ -117,7 +117,7 @@ def test_ray_private_instance_is_loopback_with_token(local_shards, tmp_path, mon
     assert "RAY_AUTH_TOKEN" not in os.environ and runner.RAY_LOCAL_ONLY_ENV not in os.environ
 
 
-def test_ray_start_head_as_in_the_readme(local_shards, tmp_path):
+def test_ray_start_head_as_in_the_readme(local_shards, tmp_path, one_ray_at_a_time):
     pytest.importorskip("ray")
     home = tmp_path / "home"
     home.mkdir()
