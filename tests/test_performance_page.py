@@ -3,27 +3,14 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import pytest
+from benchmark_module import load_benchmark
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _load_performance():
-    spec = importlib.util.spec_from_file_location("performance", ROOT / "benchmarks" / "performance.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["performance"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-P = _load_performance()
+P = load_benchmark("performance")
 
 TINY = P.Sizes(reps=1, matmul_n=128, batch=2, seq_len=8, vision_steps=2, env_cases=("rigid prop",), env_episodes=1,
                env_steps=4, frame_steps=3, render_frames=2, fewshot_classes=4, fewshot_shots=(1, 5),

@@ -2,25 +2,10 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
+from benchmark_module import load_benchmark
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("under_load", ROOT / "benchmarks" / "under_load.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["under_load"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-U = _load()
+U = load_benchmark("under_load")
 
 
 def test_fair_slowdown_is_the_lost_cpu_share():
