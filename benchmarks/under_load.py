@@ -182,9 +182,8 @@ def spin_processes(n: int) -> list[subprocess.Popen[bytes]]:
 def measure_once(stage: str, setting: Setting, busy: int, reps: int, quick: bool) -> list[float]:
     """Seconds of each repetition in a fresh process, beside ``busy`` spinning processes."""
     env = {**os.environ, **setting.env(), "PYTHONPATH": str(ROOT)}
-    for key in ("OMP_WAIT_POLICY",):
-        if not setting.passive:
-            env.pop(key, None)
+    if not setting.passive:
+        env.pop("OMP_WAIT_POLICY", None)  # OpenMP's own default (`import cmtouch` in this process set PASSIVE)
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", stage, "--threads", str(setting.threads),
            "--reps", str(reps)] + (["--quick"] if quick else [])
     spinners = spin_processes(busy)
