@@ -53,18 +53,18 @@ def find_checkpoint(root: str | Path, objective: str, dataset: str, subset: str,
       FileNotFoundError: no checkpoint of that step (the message lists the steps present).
       ValueError: the checkpoint was written by another objective or seed.
     """
-    from cmtouch.train.checkpoint import checkpoint_path, list_checkpoints, load_checkpoint
+    from cmtouch.train.checkpoint import checkpoint_path, list_checkpoints, read_touch_part
 
     d = run_dir(root, objective, dataset, subset, pretrain_seed)
     found = list_checkpoints(d)
     if not found:
         raise FileNotFoundError(f"no checkpoint ckpt-*.pt for {objective} {dataset}:{subset} seed {pretrain_seed} in {d}")
     if step is None:
-        step = int(load_checkpoint(found[-1][1])["config"]["steps"])
+        step = int(read_touch_part(found[-1][1]).config["steps"])
     path = checkpoint_path(d, step)
     if not path.is_file():
         raise FileNotFoundError(f"{d}: no checkpoint of step {step} (present: {[s for s, _ in found]})")
-    config = load_checkpoint(path)["config"]
+    config = read_touch_part(path).config
     if config.get("objective") != objective or int(config.get("seed", 0)) != int(pretrain_seed):
         raise ValueError(f"{path}: written by objective {config.get('objective')!r} seed {config.get('seed')}, "
                          f"evaluated as {objective!r} seed {pretrain_seed}; refusing")
@@ -94,12 +94,12 @@ class SourceEncoder:
 
 def load_source_encoder(ckpt: Path) -> SourceEncoder:
     """The touch encoder of a checkpoint, its normaliser and its pretraining budget."""
-    from cmtouch.train.checkpoint import load_checkpoint, load_encoder
+    from cmtouch.train.checkpoint import load_encoder, read_touch_part
 
     encoder, normalizer = load_encoder(ckpt)
-    meta = load_checkpoint(ckpt)
-    cfg = meta["config"]
-    return SourceEncoder(encoder, normalizer, int(meta["step"]) * int(cfg["batch_size"]) * int(cfg["seq_len"]), str(ckpt))
+    part = read_touch_part(ckpt)
+    cfg = part.config
+    return SourceEncoder(encoder, normalizer, part.step * int(cfg["batch_size"]) * int(cfg["seq_len"]), str(ckpt))
 
 
 def load_frozen_encoder(ckpt: Path) -> nn.Module:

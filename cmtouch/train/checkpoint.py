@@ -10,6 +10,7 @@ runs through.
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import os
 import random
@@ -137,6 +138,38 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
     return ckpt
 
 
+@dataclass(frozen=True)
+class TouchPart:
+    """What evaluation reads of a checkpoint: its config, step, input statistics and touch weights (CPU)."""
+
+    config: Mapping[str, Any]
+    step: int
+    mean: torch.Tensor
+    std: torch.Tensor
+    touch_state: Mapping[str, torch.Tensor]
+
+
+# A full checkpoint (model, optimizer, RNG, history) takes ~0.3 s to unpickle safely; evaluation asks
+# for the same file's touch part several times (to resolve a step, check the objective, build the
+# encoder), so the small part is kept per file version.
+@functools.lru_cache(maxsize=512)
+def _touch_part(path: str, version: tuple[int, int, int]) -> TouchPart:
+    ckpt = load_checkpoint(path)
+    touch = {k.removeprefix("touch."): v for k, v in ckpt["model"].items() if k.startswith("touch.")}
+    return TouchPart(ckpt["config"], int(ckpt["step"]), ckpt["normalizer"]["mean"], ckpt["normalizer"]["std"], touch)
+
+
+def read_touch_part(path: str | os.PathLike[str]) -> TouchPart:
+    """The touch part of a checkpoint, read once per version of the file (its inode, size and mtime).
+
+    Raises:
+      FileNotFoundError, ValueError: as :func:`load_checkpoint`.
+    """
+    resolved = Path(path).resolve()
+    st = resolved.stat()
+    return _touch_part(str(resolved), (st.st_ino, st.st_size, st.st_mtime_ns))
+
+
 def load_encoder(ckpt_path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> tuple[TouchEncoder, Normalizer]:
     """Rebuilds the pretrained touch encoder and its normaliser from a checkpoint.
 
@@ -145,17 +178,15 @@ def load_encoder(ckpt_path: str | os.PathLike[str], map_location: str | torch.de
       map_location: device for the tensors.
 
     Returns:
-      (encoder in eval mode, normaliser); apply as ``encoder(normalizer(t))``
-      with ``t`` float [B, T, D] built by ``touch_input``.
+      (encoder in eval mode, normaliser), fresh modules that share no tensor with any other call;
+      apply as ``encoder(normalizer(t))`` with ``t`` float [B, T, D] built by ``touch_input``.
     """
-    ckpt = load_checkpoint(ckpt_path, map_location)
-    cfg = PretrainConfig.from_dict(ckpt["config"])
-    normalizer = Normalizer(ckpt["normalizer"]["mean"], ckpt["normalizer"]["std"])
+    part = read_touch_part(ckpt_path)
+    cfg = PretrainConfig.from_dict(dict(part.config))
+    normalizer = Normalizer(part.mean, part.std)  # copies the statistics
     encoder = TouchEncoder(normalizer.dim, cfg.touch_hidden)
-    prefix = "touch."
-    state = {k[len(prefix):]: v for k, v in ckpt["model"].items() if k.startswith(prefix)}
-    encoder.load_state_dict(state)
-    return encoder.eval(), normalizer
+    encoder.load_state_dict(part.touch_state)  # copies the weights
+    return encoder.to(map_location).eval(), normalizer.to(map_location)
 
 
 def check_compatible(ckpt: Mapping[str, Any], config: PretrainConfig, path: Path,
