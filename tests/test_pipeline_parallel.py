@@ -223,6 +223,9 @@ def test_cpu_demand_and_the_budget():
     assert cpu_demand({"workers": 3}, {"num_threads": 0}, 2) == 2  # torch's default: every core, capped
     assert cpu_demand({}, {"workers": 1, "num_threads": 0}, 8) == 8
     assert cpu_demand({"num_threads": 1}, {}, 8) == 1
+    # A notebook without a num_threads parameter (environment, collection, reports) runs one thread a process.
+    assert cpu_demand({}, {}, 8) == 1
+    assert cpu_demand({"workers": 3}, {"workers": 1}, 8) == 3
     assert check_jobs("3") == 3
     for bad in ("0", "-1", "two", "1.5", ""):
         with pytest.raises(pipeline.PipelineError, match="whole number of cores"):

@@ -1,8 +1,10 @@
 """Running independent stages side by side: a scheduler over the stages' ``needs`` under a CPU budget.
 
 A stage's CPU demand comes from its parameters (the preset's, else the notebook's defaults):
-``workers`` processes × ``num_threads`` torch threads each, where ``num_threads`` 0 or absent is
-torch's default, every core; a stage asks for at most the whole budget. The budget is ``--jobs`` /
+``workers`` processes (1 if absent) × ``num_threads`` torch threads each, where ``num_threads`` 0
+is torch's default, every core; a notebook without a ``num_threads`` parameter runs one thread per
+process (the environment, collection, scaling and report notebooks set one thread themselves or
+run no torch work); a stage asks for at most the whole budget. The budget is ``--jobs`` /
 ``CMTOUCH_JOBS``, else ``os.cpu_count()``. A stage starts when every stage it needs has succeeded
 (or is cached), no stage that writes one of its outputs differently is running or still due before
 it, and its demand fits beside the running stages' (or nothing runs). With a budget of 1 the
@@ -71,12 +73,13 @@ def check_jobs(value: Any, what: str = "--jobs") -> int:
 
 
 def cpu_demand(parameters: dict[str, Any], defaults: dict[str, Any], budget: int) -> int:
-    """The cores a stage keeps busy: ``workers`` × ``num_threads`` (0 or absent: all), at most ``budget``."""
+    """The cores a stage keeps busy: ``workers`` × ``num_threads`` (0: all; no such parameter: 1), at most ``budget``."""
     def whole(name: str) -> int:
         value = parameters.get(name, defaults.get(name))
         return value if isinstance(value, int) and not isinstance(value, bool) and value > 0 else 0
 
-    threads = whole("num_threads") or budget  # torch's default: a thread per core
+    declares_threads = "num_threads" in parameters or "num_threads" in defaults
+    threads = (whole("num_threads") or budget) if declares_threads else 1  # 0: torch's default, a thread per core
     return max(1, min(budget, max(whole("workers"), 1) * threads))
 
 
