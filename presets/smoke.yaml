@@ -4,11 +4,13 @@ description: >
   mean nothing.
 stages:
   - notebook: 00_environment.ipynb
-    parameters: {render_size: 48, include_ycb: true, episode_steps: 30, film_every: 10}
+    # Two props and the YCB objects in the gallery (every object's scene is compiled by the object sweep test).
+    parameters: {render_size: 48, gallery_props: "4,13", include_ycb: true, episode_steps: 30, film_every: 10}
+  # One props worker: 32 short episodes, and one core left for the environment notebook beside it.
   - name: 01_collection-props
     notebook: 01_collection.ipynb
     parameters: {dataset: props, classes: "29,4,26,30,42,8,13,25", per_class: 3, test_per_class: 1,
-                 episode_steps: 50, workers: 2, compare_objects: "4,13", compare_episodes: 1,
+                 episode_steps: 50, workers: 1, compare_objects: "4,13", compare_episodes: 1,
                  informativeness_shots: "1,2", informativeness_steps: 5, sample_episodes: 1}
   - name: 01_collection-ycb
     notebook: 01_collection.ipynb
@@ -22,6 +24,8 @@ stages:
     parameters: {steps: 3, set_steps: 2, all_seeds: [0, 1], set_seeds: [0, 1], curve_points: 3, batch_size: 2,
                  seq_len: 16, vision_steps: 4, ckpt_every: 0, device: cpu, num_threads: 1}
   # within first: it chooses the headline episode feature on validation episodes; the others reuse it.
+  # The linear and k-NN probes run in within only: their code is the same in every experiment, and
+  # 60-way logistic regressions were half of the pose stage.
   # One torch thread everywhere: tiny tensors gain nothing from two, and two threads beside other
   # busy processes ran 15-27x slower on 2 cores (CI shares its machine).
   - name: 03_few_shot-within
@@ -32,15 +36,15 @@ stages:
   - name: 03_few_shot-cross
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*", "03_few_shot-within"]
-    parameters: {<<: *fewshot, experiment: cross, feature_variants: false}
+    parameters: {<<: *fewshot, experiment: cross, feature_variants: false, probes: false}
   - name: 03_few_shot-unseen
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*", "03_few_shot-within"]
-    parameters: {<<: *fewshot, experiment: unseen, feature_variants: false}
+    parameters: {<<: *fewshot, experiment: unseen, feature_variants: false, probes: false}
   - name: 03_few_shot-pose
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*", "03_few_shot-within"]
-    parameters: {<<: *fewshot, experiment: pose, feature_variants: false}
+    parameters: {<<: *fewshot, experiment: pose, feature_variants: false, probes: false}
   - notebook: 04_tables.ipynb
     needs: ["03_few_shot-*"]
     parameters: {shots: [1, 2], pose_object_shot: 1}

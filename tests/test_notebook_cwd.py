@@ -20,7 +20,8 @@ from cmtouch.report.notebook_record import image_outputs, output_problems
 
 NOTEBOOKS = paths.ROOT / "notebooks"
 TINY = {
-    "00_environment.ipynb": {"render_size": 32, "include_ycb": False, "episode_steps": 20, "film_every": 10},
+    "00_environment.ipynb": {"render_size": 32, "gallery_props": "4", "include_ycb": False, "episode_steps": 20,
+                             "film_every": 10},
     "01_collection.ipynb": {"dataset": "props", "classes": "4,13", "per_class": 3, "test_per_class": 1,
                             "episode_steps": 20, "workers": 1, "compare_objects": "4", "compare_episodes": 1,
                             "informativeness_shots": "1,2", "informativeness_steps": 3, "sample_episodes": 1},
