@@ -8,6 +8,7 @@ feature variants, probes, fine-tuning), unseen, cross and pose through ``run_exp
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -18,7 +19,7 @@ from cmtouch.data.objects import PROPS_SET1, PROPS_SET2, YCB_SET1, YCB_SET2
 from cmtouch.data.synthetic import synthetic_paired_episodes
 from cmtouch.data.tfrecord import write_episodes
 from cmtouch.evaluate.fewshot import FewShotConfig
-from cmtouch.evaluate.run import run_experiment
+from cmtouch.evaluate.run import RunOptions, run_experiment
 from cmtouch.pretrain_plan import run_dir
 from cmtouch.train import PretrainConfig, pretrain
 
@@ -61,14 +62,14 @@ def build(root: Path) -> None:
 def run_all(root: Path) -> None:
     """The four experiments (within first: it chooses the headline pooling the others read)."""
     torch.set_num_threads(1)
-    common = dict(data=root / "data", checkpoints=root / "pretrain", out=root / "results", shots=[1, 2], seeds=2,
-                  config=FAST, pretrain_seeds=[0, 1])
-    run_experiment("within", ["cmc", "raw", "scratch", "random"], feature_variants=True, probes=True, finetune=True,
-                   **common)
-    run_experiment("unseen", ["cmc", "raw", "scratch", "random"], **common)
-    run_experiment("cross", ["cmc", "raw", "scratch", "random"], datasets=["props"], scratch_variants=True,
-                   feature_variants=True, **common)
-    run_experiment("pose", ["cmc", "raw", "random"], **common)
+    common = RunOptions(data=root / "data", checkpoints=root / "pretrain", out=root / "results", shots=[1, 2], seeds=2,
+                        config=FAST, pretrain_seeds=[0, 1])
+    run_experiment("within", ["cmc", "raw", "scratch", "random"],
+                   dataclasses.replace(common, feature_variants=True, probes=True, finetune=True))
+    run_experiment("unseen", ["cmc", "raw", "scratch", "random"], common)
+    run_experiment("cross", ["cmc", "raw", "scratch", "random"],
+                   dataclasses.replace(common, datasets=["props"], scratch_variants=True, feature_variants=True))
+    run_experiment("pose", ["cmc", "raw", "random"], common)
 
 
 def compare(a: Path, b: Path) -> list[str]:

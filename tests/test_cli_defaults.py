@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import inspect
 from pathlib import Path
 from typing import Any
 
@@ -13,7 +12,7 @@ import pytest
 
 from cmtouch.evaluate import cli as fewshot_cli
 from cmtouch.evaluate.fewshot import FewShotConfig
-from cmtouch.evaluate.run import run_experiment
+from cmtouch.evaluate.run import RunOptions
 from cmtouch.pipeline import notebook_defaults
 from cmtouch.train import PretrainConfig
 from cmtouch.train import cli as pretrain_cli
@@ -43,14 +42,15 @@ NOTEBOOK_03_DIFFERS = {
     "pooling": "the notebook runs within first and chooses the feature on validation (auto); one `cmtouch "
                "fewshot` run pools the paper's last step unless told --pooling auto",
 }
-# Notebook 03's run parameters named like run_experiment's arguments that default otherwise, and why.
+# Notebook 03's run parameters named like a RunOptions field that default otherwise, and why.
 NOTEBOOK_03_RUN_DIFFERS = {
-    "shots": "three shot counts fit the CPU budget (run_experiment: the paper's seven, splits.SHOTS)",
+    "shots": "three shot counts fit the CPU budget (RunOptions: the paper's seven, splits.SHOTS)",
 }
 
 
 def _field_defaults(cls: type) -> dict[str, Any]:
-    return {f.name: f.default for f in dataclasses.fields(cls)}
+    """Name → default of each field that has one."""
+    return {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
 
 
 def _same(a: Any, b: Any) -> bool:
@@ -110,13 +110,12 @@ def test_pretrain_cli_refuses_bad_values(capsys: pytest.CaptureFixture[str]) -> 
         assert said in capsys.readouterr().err
 
 
-def test_fewshot_cli_defaults_are_the_config_and_run_experiment_defaults() -> None:
+def test_fewshot_cli_defaults_are_the_config_and_run_options_defaults() -> None:
     args = fewshot_cli.parser().parse_args(FEWSHOT_ARGV)
     defaults = _field_defaults(FewShotConfig)
     assert {n: getattr(args, n) for n in defaults} == defaults  # every field is a flag with the field's default
     assert FewShotConfig(**config_values(FewShotConfig, args)) == FewShotConfig()
-    run = {n: p.default for n, p in inspect.signature(run_experiment).parameters.items()
-           if p.default is not inspect.Parameter.empty}
+    run = _field_defaults(RunOptions)
     flagged = {n: getattr(args, n) for n in run if n in vars(args) and n not in ("cache",)}
     assert {"shots", "seeds", "root_seed", "pretrain_steps", "pretrain_seeds", "finetune", "probes", "progress",
             "feature_variants", "source_variants"} <= set(flagged)
@@ -136,11 +135,10 @@ def test_notebook_02_defaults_agree_with_the_pretrain_config() -> None:
                     NOTEBOOK_02_DIFFERS)
 
 
-def test_notebook_03_defaults_agree_with_the_fewshot_config_and_run_experiment() -> None:
+def test_notebook_03_defaults_agree_with_the_fewshot_config_and_run_options() -> None:
     nb = notebook_defaults(NOTEBOOKS / "03_few_shot.ipynb")
     _check_notebook(nb, _field_defaults(FewShotConfig), NOTEBOOK_03_DIFFERS)
-    run = {n: p.default for n, p in inspect.signature(run_experiment).parameters.items()
-           if p.default is not inspect.Parameter.empty and n != "config"}
+    run = {n: v for n, v in _field_defaults(RunOptions).items() if n != "config"}
     _check_notebook(nb, run, NOTEBOOK_03_RUN_DIFFERS)
 
 

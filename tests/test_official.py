@@ -37,7 +37,7 @@ def test_link_release_and_pretrain_and_evaluate(tmp_path):
     assert link_release(release, root / "data") == linked  # idempotent
 
     from cmtouch.evaluate.fewshot import FewShotConfig
-    from cmtouch.evaluate.run import load_pool, run_experiment
+    from cmtouch.evaluate.run import RunOptions, load_pool, run_experiment
     from cmtouch.train import PretrainConfig, load_train_episodes, pretrain
 
     pool = load_pool(root / "data", "props")
@@ -48,9 +48,9 @@ def test_link_release_and_pretrain_and_evaluate(tmp_path):
     pretrain(PretrainConfig(objective="tcn", out_dir=str(ckpt_dir), steps=2, batch_size=2, seq_len=8,
                             vision_steps=4, ckpt_every=0, device="cpu", data_dir=str(root / "data" / "props")),
              progress=False)
-    results, _ = run_experiment("within", ["tcn", "raw"], data=root / "data", checkpoints=root / "pretrain",
-                                out=root / "results", datasets=["props"], shots=[1], seeds=1,
-                                config=FewShotConfig(steps=5))
+    results, _ = run_experiment("within", ["tcn", "raw"], RunOptions(
+        data=root / "data", checkpoints=root / "pretrain", out=root / "results", datasets=["props"], shots=[1],
+        seeds=1, config=FewShotConfig(steps=5)))
     assert set(results["method"]) == {"tcn", "raw"} and results["accuracy"].notna().all()
 
 

@@ -204,7 +204,7 @@ def test_a_released_encoder_is_scored_like_any_frozen_encoder_without_pretrainin
 
     import cmtouch
     from cmtouch.evaluate.fewshot import FewShotConfig
-    from cmtouch.evaluate.run import canonical_method, released_encoder, released_methods, run_experiment
+    from cmtouch.evaluate.run import RunOptions, canonical_method, released_encoder, released_methods, run_experiment
 
     assert canonical_method("released-CM-GEN") == "released-gen"
     assert released_methods("gen, CMC") == released_methods(["gen", "released-cmc"]) == ["released-gen", "released-cmc"]
@@ -213,9 +213,9 @@ def test_a_released_encoder_is_scored_like_any_frozen_encoder_without_pretrainin
         canonical_method("released-nope")
     tiny_dataset(tmp_path / "data" / "props", "props", per_class=4)
     config = FewShotConfig(steps=5, batch_size=4, pooling="mean", num_threads=1)
-    results, _ = run_experiment("within", ["raw", "released-gen"], data=tmp_path / "data", checkpoints=None,
-                                out=tmp_path / "results", datasets=["props"], shots=[1], seeds=2, config=config,
-                                pretrain_seeds=[0, 1])
+    results, _ = run_experiment("within", ["raw", "released-gen"], RunOptions(
+        data=tmp_path / "data", checkpoints=None, out=tmp_path / "results", datasets=["props"], shots=[1], seeds=2,
+        config=config, pretrain_seeds=[0, 1]))
     released = results[results["method"] == "released-gen"]
     assert len(released) == 2 and released["pretrain_seed"].isna().all()  # once, like raw: no preset seed in it
     assert released["accuracy"].between(0, 1).all()

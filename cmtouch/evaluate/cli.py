@@ -27,7 +27,6 @@ report reads them.
 from __future__ import annotations
 
 import argparse
-import inspect
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -35,7 +34,7 @@ from typing import TYPE_CHECKING
 from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate.features import POOLINGS
 from cmtouch.evaluate.fewshot import FewShotConfig
-from cmtouch.evaluate.run import BASELINES, canonical_method, run_experiment
+from cmtouch.evaluate.run import BASELINES, RunOptions, canonical_method, run_experiment
 from cmtouch.train.arguments import Flag, add_config_arguments, config_values
 
 if TYPE_CHECKING:
@@ -50,10 +49,6 @@ def _objectives() -> tuple[str, ...]:
     return OBJECTIVES
 
 
-# run_experiment's own defaults: the command line repeats none of them.
-_RUN = inspect.signature(run_experiment).parameters
-
-
 def parser() -> argparse.ArgumentParser:
     """The parser of ``cmtouch fewshot``: the experiment, its methods and inputs, and every
     :class:`FewShotConfig` field as a flag generated from the field (type, default, docstring help)."""
@@ -63,8 +58,9 @@ def parser() -> argparse.ArgumentParser:
                    help="objective or baseline (raw, scratch, random); repeatable; 'all' = every one")
     p.add_argument("--dataset", choices=ex.DATASETS, action="append",
                    help="within/unseen: evaluated dataset; cross: pretraining dataset (default: both)")
-    p.add_argument("--shots", type=int, nargs="+", default=list(_RUN["shots"].default))
-    p.add_argument("--seeds", type=int, default=_RUN["seeds"].default, help="few-shot seeds (subset draw + classifier init)")
+    # The run's defaults are RunOptions': the command line repeats none of them.
+    p.add_argument("--shots", type=int, nargs="+", default=list(RunOptions.shots))
+    p.add_argument("--seeds", type=int, default=RunOptions.seeds, help="few-shot seeds (subset draw + classifier init)")
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--data", type=Path, help="dataset root (see module doc)")
     p.add_argument("--checkpoints", type=Path, help="pretraining checkpoint root (see module doc)")
@@ -73,11 +69,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-source-variants", dest="source_variants", action="store_false",
                    help="unseen / cross: do not also report the frozen encoders under the source set's input statistics "
                         "(<method>~src)")
-    p.add_argument("--pretrain-steps", type=int, default=_RUN["pretrain_steps"].default,
+    p.add_argument("--pretrain-steps", type=int, default=RunOptions.pretrain_steps,
                    help="checkpoint step (default: each run's configured final step)")
-    p.add_argument("--pretrain-seeds", type=int, nargs="+", default=list(_RUN["pretrain_seeds"].default),
+    p.add_argument("--pretrain-seeds", type=int, nargs="+", default=list(RunOptions.pretrain_seeds),
                    help="pretraining seeds to evaluate")
-    p.add_argument("--root-seed", type=int, default=_RUN["root_seed"].default)
+    p.add_argument("--root-seed", type=int, default=RunOptions.root_seed)
     p.add_argument("--finetune", action="store_true", help="add <objective>+finetune")
     p.add_argument("--probes", action="store_true", help="add <objective>+linear and <objective>+knn")
     p.add_argument("--progress", action="store_true")
@@ -108,12 +104,12 @@ def execute(args: argparse.Namespace) -> tuple[int, tuple[pd.DataFrame, Confusio
         print(f"cmtouch fewshot: {e}", file=sys.stderr)
         return 2, None
     try:
-        outcome = run_experiment(
-            args.experiment, names, data=args.data, checkpoints=args.checkpoints, out=args.out,
-            datasets=args.dataset, shots=args.shots, seeds=args.seeds, config=config, cache=args.cache,
-            root_seed=args.root_seed, finetune=args.finetune, probes=args.probes, progress=args.progress,
-            pretrain_steps=args.pretrain_steps, pretrain_seeds=args.pretrain_seeds,
-            feature_variants=args.feature_variants, source_variants=args.source_variants)
+        outcome = run_experiment(args.experiment, names, RunOptions(
+            data=args.data, checkpoints=args.checkpoints, out=args.out, datasets=args.dataset, shots=args.shots,
+            seeds=args.seeds, config=config, cache=args.cache, root_seed=args.root_seed, finetune=args.finetune,
+            probes=args.probes, progress=args.progress, pretrain_steps=args.pretrain_steps,
+            pretrain_seeds=args.pretrain_seeds, feature_variants=args.feature_variants,
+            source_variants=args.source_variants))
     except FileNotFoundError as e:  # a missing dataset or checkpoint: its own message names it
         print(f"cmtouch fewshot: error: {e}", file=sys.stderr)
         return 2, None

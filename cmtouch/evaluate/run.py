@@ -102,7 +102,29 @@ __all__ = [
 
 @dataclasses.dataclass(frozen=True)
 class RunOptions:
-    """Everything ``run_experiment`` takes besides the experiment and its methods (see there)."""
+    """Everything ``run_experiment`` takes besides the experiment and its methods.
+
+    Attributes:
+      data: dataset root (``data/<props|ycb>/`` with ``*-test`` held-out shards).
+      checkpoints: pretraining root (``<objective>/<dataset>-<set>[-seed<N>]/ckpt-*.pt``).
+      out: results directory.
+      datasets: restrict to these datasets (None: both).
+      shots: shots per class of the few-shot protocol.
+      seeds: few-shot seeds; seed s draws the same subsets and classifier inits under every pretraining seed.
+      config: the classifier recipe; ``pooling`` "auto" takes the headline feature chosen on validation episodes.
+      cache: feature cache (None: ``out/features``).
+      root_seed: the few-shot protocol's root seed.
+      finetune: add the fine-tuned variants (``<objective>+finetune``).
+      probes: add the probe variants (``<objective>+linear``, ``<objective>+knn``).
+      progress: show progress bars.
+      pretrain_steps: the checkpoint step to evaluate (None: each run's configured final step).
+      pretrain_seeds: pretraining seeds to evaluate (results carry a ``pretrain_seed`` column).
+      feature_variants: also report every other pooling as ``<method>@<pooling>`` (and ``raw@last``), on the first
+        pretraining seed.
+      scratch_variants: scratch trains under every pooling too (costly).
+      source_variants: in unseen and cross, also report every frozen encoder under the source set's input statistics
+        (``<method>~src``, module doc).
+    """
 
     data: Path
     checkpoints: Path | None
@@ -133,64 +155,23 @@ class RunOptions:
         return Protocol(self.shots, self.seeds, self.config, self.root_seed, self.progress)
 
 
-_D = RunOptions  # the defaults of run_experiment's keywords are RunOptions'
-
-
-def run_experiment(
-    experiment: str,
-    methods: Sequence[str],
-    *,
-    data: Path,
-    checkpoints: Path | None,
-    out: Path,
-    datasets: Sequence[str] | None = _D.datasets,
-    shots: Sequence[int] = _D.shots,
-    seeds: int = _D.seeds,
-    config: FewShotConfig = _D.config,
-    cache: Path | None = _D.cache,
-    root_seed: int = _D.root_seed,
-    finetune: bool = _D.finetune,
-    probes: bool = _D.probes,
-    progress: bool = _D.progress,
-    pretrain_steps: int | None = _D.pretrain_steps,
-    pretrain_seeds: Sequence[int] = _D.pretrain_seeds,
-    feature_variants: bool = _D.feature_variants,
-    scratch_variants: bool = _D.scratch_variants,
-    source_variants: bool = _D.source_variants,
-) -> tuple[pd.DataFrame, Confusions]:
+def run_experiment(experiment: str, methods: Sequence[str], options: RunOptions) -> tuple[pd.DataFrame, Confusions]:
     """Runs one experiment over ``methods``; writes ``out/<experiment>.csv`` and its per-episode sidecar.
+
+    Few-shot seeds and pretraining seeds are crossed factors. The within
+    experiment chooses the headline feature of ``config.pooling`` "auto"
+    (``feature_choice``), the others read it. Raw and scratch never see a
+    pretrained encoder: they run once, with an empty ``pretrain_seed``.
 
     Args:
       experiment: one of :data:`cmtouch.evaluate.experiments.EXPERIMENTS`.
       methods: canonical objective names and/or baselines (``raw``, ``scratch``, ``random``).
-      data: dataset root (``data/<props|ycb>/`` with ``*-test`` held-out shards).
-      checkpoints: pretraining root (``<objective>/<dataset>-<set>[-seed<N>]/ckpt-*.pt``).
-      out: results directory.
-      datasets: restrict to these datasets (default both).
-      shots, seeds, config, root_seed: the few-shot protocol. Few-shot seed s draws
-        the same subsets and classifier inits under every pretraining seed
-        (pretraining and few-shot seeds are crossed factors). ``config.pooling``
-        "auto" takes the headline feature chosen on validation episodes
-        (``feature_choice``): the within experiment chooses it, the others read it.
-      cache: feature cache (default ``out/features``).
-      finetune, probes: add the fine-tuned and probe variants.
-      progress: show progress bars.
-      pretrain_steps: the checkpoint step to evaluate (None: each run's configured final step).
-      pretrain_seeds: pretraining seeds to evaluate; results carry a ``pretrain_seed``
-        column. Raw and scratch never see a pretrained encoder: they run once,
-        with an empty ``pretrain_seed``.
-      feature_variants: also report every other pooling as ``<method>@<pooling>`` (and ``raw@last``),
-        on the first pretraining seed.
-      scratch_variants: scratch trains under every pooling too (costly).
-      source_variants: in unseen and cross, also report every frozen encoder
-        under the source set's input statistics (``<method>~src``, module doc).
+      options: the inputs, the outputs, the protocol and the variants (:class:`RunOptions`).
 
     Returns:
       ``(results DataFrame, pose confusions dict)``.
     """
-    options = RunOptions(Path(data), checkpoints, Path(out), datasets, shots, seeds, config, cache, root_seed, finetune,
-                         probes, progress, pretrain_steps, pretrain_seeds, feature_variants, scratch_variants,
-                         source_variants)
+    options = dataclasses.replace(options, data=Path(options.data), out=Path(options.out))
     return run_spec(experiment_spec(experiment), methods, options)
 
 
