@@ -17,6 +17,7 @@ from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate import features as F
 from cmtouch.evaluate import run
 from cmtouch.evaluate.fewshot import FewShotConfig
+from cmtouch.evaluate.tasks import Protocol
 from cmtouch.models.touch import Normalizer
 from cmtouch.pretrain_plan import run_dir
 from cmtouch.train import PretrainConfig, list_checkpoints, load_checkpoint, pretrain
@@ -139,9 +140,9 @@ def test_the_random_encoder_is_the_paired_step_0_and_its_seed_init(study: Path) 
 
 def test_cross_uses_the_target_statistics_and_reports_the_source_rule(study: Path) -> None:
     out = study / "out"
-    res, _ = run.run_experiment("cross", ["cmc", "raw", "scratch", "random"], data=study / "data",
-                                checkpoints=study / "pretrain", out=out, datasets=["props"], shots=[1, 2], seeds=2,
-                                config=FAST, pretrain_seeds=[0, 1])
+    res, _ = run.run_experiment("cross", ["cmc", "raw", "scratch", "random"], run.RunOptions(
+        data=study / "data", checkpoints=study / "pretrain", out=out, datasets=["props"], shots=[1, 2], seeds=2,
+        config=FAST, pretrain_seeds=[0, 1]))
     methods = set(res["method"])
     assert methods == {"cmc", "cmc~src", "raw", "scratch", "random-frozen", "random-frozen~src"}
     # Raw and scratch once (no pretraining seed); the encoders once per pretraining seed.
@@ -177,8 +178,8 @@ def test_within_step_0_is_extracted_once_for_every_objective(study: Path, tmp_pa
     b = run.load_source_encoder(run.find_checkpoint(study / "pretrain", "tcn", "props", "all", 0))
     stats = run.target_statistics(np.ones((2, 3, 63)))
     assert F.weights_digest(a.frozen(stats)) == F.weights_digest(b.frozen(stats))
-    curve = cc.curve_results(study / "data", study / "pretrain", ["cmc", "tcn"], datasets=["props"], shots=[1],
-                             seeds=1, config=FAST, cache=tmp_path)
+    curve = cc.curve_results(cc.CurveInputs(study / "data", study / "pretrain", tmp_path), ["cmc", "tcn"],
+                             protocol=Protocol(shots=[1], seeds=1, config=FAST), datasets=["props"])
     assert len(list(tmp_path.glob("*.npz"))) == 3  # step 0 (shared), cmc's and tcn's final checkpoints
     zero = curve[curve.pretrain_step == 0]
     assert zero.groupby("method")["accuracy"].first().nunique() == 1

@@ -18,6 +18,7 @@ The CSV lands under ``figures/<preset>/``, the figure
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -30,29 +31,45 @@ from cmtouch.evaluate.features import cached_feature_set, weights_digest
 from cmtouch.evaluate.fewshot import FewShotConfig
 from cmtouch.evaluate.run import find_checkpoint, load_pool, load_source_encoder, target_statistics, train_inputs
 from cmtouch.evaluate.scaling import PAPER_TOUCH_STEPS
+from cmtouch.evaluate.tasks import Protocol
 from cmtouch.files import atomic_write_text
 from cmtouch.models.touch import Normalizer
 from cmtouch.pretrain_plan import run_dir
 
 
+@dataclasses.dataclass(frozen=True)
+class CurveInputs:
+    """Where the compute curve and its t-SNE panels read from.
+
+    Attributes:
+      data: dataset root (``load_pool``).
+      checkpoints: pretraining root; the ``<dataset>-all`` runs are used.
+      cache: feature cache.
+    """
+
+    data: Path
+    checkpoints: Path
+    cache: Path
+
+
 def curve_results(
-    data: Path,
-    checkpoints: Path,
+    inputs: CurveInputs,
     objectives: Sequence[str],
     *,
+    protocol: Protocol,
     datasets: Sequence[str] = ex.DATASETS,
     pretrain_seeds: Sequence[int] = (0,),
-    shots: Sequence[int] = (1, 5, 20),
-    seeds: int = 3,
-    config: FewShotConfig = FewShotConfig(),
-    cache: Path,
-    root_seed: int = 0,
     within: Path | None = None,
-    progress: bool = False,
 ) -> pd.DataFrame:
     """Within-experiment accuracy of every kept checkpoint.
 
     Args:
+      inputs: the datasets, the checkpoints and the feature cache.
+      objectives: whose checkpoints.
+      protocol: the few-shot protocol of the within fits (shots, seeds, recipe, root seed); its ``progress``
+        shows one bar over the (dataset, seed, objective) runs.
+      datasets: the datasets evaluated.
+      pretrain_seeds: the pretraining seeds evaluated.
       within: the within experiment's results CSV; its MLP cells (per-episode
         sidecar, ``experiments.known_cells``) that are identical to a curve
         cell (same features, subset, seed and recipe: one fit key) are taken
@@ -68,16 +85,17 @@ def curve_results(
     known = ex.known_cells(ex.episodes_path(within)) if within is not None else None
     frames = []
     bar = tqdm(total=len(datasets) * len(pretrain_seeds) * len(objectives), desc="compute curve (runs)",
-               disable=not progress)
+               disable=not protocol.progress)
     for ds in datasets:
-        pool = load_pool(data, ds)
+        pool = load_pool(inputs.data, ds)
         assert pool.inputs is not None
         stats = target_statistics(train_inputs(pool))
         for seed in pretrain_seeds:
             # Every distinct encoder of this (dataset, seed) is one method of one within run, so its fits batch.
-            features, points = _kept_encoders(checkpoints, objectives, (ds, seed), (pool, stats), (cache, config),
-                                              bar.update)
-            res = ex.run_within(pool, features, shots=shots, seeds=seeds, config=config, root_seed=root_seed, known=known)
+            features, points = _kept_encoders(inputs.checkpoints, objectives, (ds, seed), (pool, stats),
+                                              (inputs.cache, protocol.config), bar.update)
+            res = ex.run_within(pool, features, shots=protocol.shots, seeds=protocol.seeds, config=protocol.config,
+                                root_seed=protocol.root_seed, known=known)
             by_key = dict(tuple(res.groupby("method", sort=False)))
             frames += [by_key[key].assign(method=obj, pretrain_step=step, pretrain_seed=seed, pretrain_touch_steps=touch)
                        for obj, step, touch, key in points]
@@ -150,31 +168,29 @@ def write(curve: pd.DataFrame, summary: pd.DataFrame, out_dir: str | os.PathLike
             "summary": atomic_write_text(out / "compute_curve_summary.csv", summary.to_csv(index=False))}
 
 
-def tsne_panels(data: Path, checkpoints: Path, objective: str, dataset: str, *, cache: Path, pooling: str,
+def tsne_panels(inputs: CurveInputs, objective: str, dataset: str, *, pooling: str,
                 pretrain_seed: int = 0) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Frozen features of one objective's untrained (step 0) and final encoders on a dataset's test episodes.
 
     Args:
-      data: dataset root (``load_pool``).
-      checkpoints: pretraining root; the ``<dataset>-all`` run of ``pretrain_seed`` is used.
+      inputs: the datasets, the checkpoints (the ``<dataset>-all`` run of ``pretrain_seed``) and the feature cache.
       objective: whose encoders.
       dataset: whose test episodes.
-      cache: feature cache.
       pooling: the episode feature.
       pretrain_seed: which pretraining run.
 
     Returns:
       (panel title → ``[N, F]`` features, ``[N]`` class ids): the input of :func:`tsne_figure`.
     """
-    pool = load_pool(data, dataset)
+    pool = load_pool(inputs.data, dataset)
     assert pool.inputs is not None
     test = np.flatnonzero(pool.is_test)
     stats = target_statistics(train_inputs(pool))
     panels = {}
     for title, step in ((f"random encoder (step 0 of {objective})", 0), (f"{objective}, final checkpoint", None)):
-        path = find_checkpoint(checkpoints, objective, dataset, "all", step, pretrain_seed)
+        path = find_checkpoint(inputs.checkpoints, objective, dataset, "all", step, pretrain_seed)
         module = load_source_encoder(path).frozen(stats)
-        panels[title] = cached_feature_set(module, pool.inputs, cache, source=path)[pooling][test]
+        panels[title] = cached_feature_set(module, pool.inputs, inputs.cache, source=path)[pooling][test]
     return panels, np.asarray(pool.object_id)[test]
 
 

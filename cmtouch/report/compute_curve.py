@@ -13,10 +13,18 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cmtouch.evaluate.compute_curve import curve_results, reference_lines, summarize, tsne_figure, tsne_panels, write
+from cmtouch.evaluate.compute_curve import (
+    CurveInputs,
+    curve_results,
+    reference_lines,
+    summarize,
+    tsne_figure,
+    tsne_panels,
+    write,
+)
 from cmtouch.report.tables import display_name
 
-__all__ = ["curve_results", "plot", "reference_lines", "summarize", "tsne_figure", "tsne_panels", "write"]
+__all__ = ["CurveInputs", "curve_results", "plot", "reference_lines", "summarize", "tsne_figure", "tsne_panels", "write"]
 
 
 def plot(summary: pd.DataFrame, references: pd.DataFrame, stem: str | os.PathLike[str], title: str = "") -> list[Path]:
