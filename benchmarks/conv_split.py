@@ -34,7 +34,7 @@ def _batches(objective: str, batch: int, seq_len: int, k: int, n: int) -> tuple:
     from cmtouch.train import EpisodeBatches, PretrainConfig
 
     cfg = PretrainConfig(objective=objective, batch_size=batch, seq_len=seq_len, vision_steps=k, device="cpu", prefetch=0)
-    source = EpisodeBatches(synthetic_paired_episodes(max(batch, 8), seq_len, seed=0), batch, seq_len, k, seed=0)
+    source = EpisodeBatches(synthetic_paired_episodes(max(batch, 8), seq_len, seed=0), cfg)
     return cfg, source, [source.batch(step) for step in range(1, n + 1)]
 
 

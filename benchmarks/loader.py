@@ -34,14 +34,15 @@ DEPTHS = (0, 1, 2, 4)
 def sources(episodes: list[dict[str, Any]], cache_dir: Path, setting: tuple[int, int, int]) -> dict[str, Any]:
     """The setting's batch sources: in memory and from a frame cache of the same episodes."""
     from cmtouch.data.framecache import FrameCache, build_frame_cache
-    from cmtouch.train import EpisodeBatches
+    from cmtouch.train import EpisodeBatches, PretrainConfig
 
     B, T, K = setting
     final = cache_dir / "frames-bench"
     if not final.exists():
         build_frame_cache(episodes, final)
     cached = FrameCache(final).episodes()
-    return {"ram": EpisodeBatches(episodes, B, T, K, seed=0), "cache": EpisodeBatches(cached, B, T, K, seed=0)}
+    config = PretrainConfig(batch_size=B, seq_len=T, vision_steps=K)
+    return {"ram": EpisodeBatches(episodes, config), "cache": EpisodeBatches(cached, config)}
 
 
 def time_paths(src: dict[str, Any], steps: int, pin: bool) -> dict[str, float]:

@@ -249,8 +249,7 @@ def _pretrain_setup(objective: str, sizes: Sizes, prec: str) -> tuple[nn.Module,
 
     cfg = PretrainConfig(objective=objective, batch_size=sizes.batch, seq_len=sizes.seq_len,
                          vision_steps=sizes.vision_steps, precision=prec, device="cpu", num_threads=1)
-    source = EpisodeBatches(synthetic_paired_episodes(max(sizes.batch, 8), sizes.seq_len, seed=0), sizes.batch,
-                            sizes.seq_len, cfg.vision_steps, seed=0)
+    source = EpisodeBatches(synthetic_paired_episodes(max(sizes.batch, 8), sizes.seq_len, seed=0), cfg)
     torch.manual_seed(0)
     model = CrossModalModel(cfg, Normalizer.from_arrays(source.touch))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)

@@ -121,7 +121,7 @@ def measure(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     steps = step_seconds(work / "run")
     record["step_ms_median"] = 1000 * statistics.median(steps) if steps else None
     sampler.phase("loader")
-    source = EpisodeBatches(episodes, config.batch_size, config.seq_len, config.vision_steps, seed=config.seed)
+    source = EpisodeBatches(episodes, config)
     buffers, times = BatchBuffers(source, pin=False), []
     for s in range(args.loader_steps):
         t = time.perf_counter()

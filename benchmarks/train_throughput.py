@@ -65,7 +65,7 @@ class _Runner:
                                   channels_last=not naive, precision="bf16" if variant == "bf16" else "fp32",
                                   prefetch=0 if naive else 2, device=device)
         self.info = {"objective": objective, "setting": setting, "variant": variant, "B": B, "T": T, "K": K}
-        source = EpisodeBatches(synthetic_paired_episodes(max(B, 8), T, seed=0), B, T, self.cfg.vision_steps, seed=0)
+        source = EpisodeBatches(synthetic_paired_episodes(max(B, 8), T, seed=0), self.cfg)
         torch.manual_seed(0)
         self.device = torch.device(device)
         self.model = CrossModalModel(self.cfg, Normalizer.from_arrays(source.touch)).to(self.device)

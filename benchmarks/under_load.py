@@ -77,7 +77,7 @@ def _pretrain_work(quick: bool) -> Callable[[], None]:
     prec = resolve_precision("auto", torch.device("cpu"))
     cfg = PretrainConfig(objective="gen", batch_size=8, seq_len=50, vision_steps=4 if quick else 10,
                          precision=prec, device="cpu")
-    source = EpisodeBatches(synthetic_paired_episodes(8, 50, seed=0), 8, 50, cfg.vision_steps, seed=0)
+    source = EpisodeBatches(synthetic_paired_episodes(8, 50, seed=0), cfg)
     torch.manual_seed(0)
     model = CrossModalModel(cfg, Normalizer.from_arrays(source.touch))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)

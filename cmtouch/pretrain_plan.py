@@ -115,7 +115,7 @@ def pretrain_runs(
       Run → the path of its checkpoint at its final step.
     """
     from cmtouch.data import objects
-    from cmtouch.train import pretrain
+    from cmtouch.train import ExistingRun, pretrain
 
     checkpoints: dict[Run, Path] = {}
     configs: dict[Run, PretrainConfig] = {}
@@ -138,18 +138,18 @@ def pretrain_runs(
             from cmtouch.data.synthetic import synthetic_paired_episodes
 
             loaded = synthetic_paired_episodes(synthetic_episodes, recipe.seq_len, run[2], image_size=recipe.image_size)
-        checkpoints[run] = pretrain(config, loaded, on_config_change="replace")
+        checkpoints[run] = pretrain(config, loaded, existing=ExistingRun(on_config_change="replace"))
     return checkpoints
 
 
 def _train_one(config_dict: dict[str, Any]) -> tuple[str, float]:
     """A worker's job: (resume and) finish one run; returns its final checkpoint and the seconds it took."""
-    from cmtouch.train import PretrainConfig, pretrain
+    from cmtouch.train import ExistingRun, PretrainConfig, pretrain
 
     config = PretrainConfig.from_dict(config_dict)
     start = time.perf_counter()
     # Frames from the dataset's frame cache: every process and run shares one decoded copy on disk.
-    final = pretrain(config, None, progress=False, on_config_change="replace")
+    final = pretrain(config, None, existing=ExistingRun(on_config_change="replace"), progress=False)
     return str(final), time.perf_counter() - start
 
 
@@ -159,7 +159,7 @@ def train_side_by_side(configs: Sequence[PretrainConfig], workers: int,
 
     Each run is the function of its config alone, so the checkpoints equal
     those of one process (tested). A finished run returns at once; a run
-    directory of other parameters is moved aside (``on_config_change="replace"``).
+    directory of other parameters is moved aside (``ExistingRun(on_config_change="replace")``).
     Order the configs longest first, grouped by dataset, so that each process
     switches dataset rarely.
 

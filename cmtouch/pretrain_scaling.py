@@ -96,9 +96,9 @@ def run_all(runs: Sequence[ScalingRun], recipe: PretrainConfig, root: str | Path
     """Trains (or resumes) every run in ``workers`` processes, the costliest first; returns run name → final checkpoint.
 
     A finished run returns at once; a run directory of other parameters is
-    moved aside (``pretrain(on_config_change="replace")``). Props runs are
-    scheduled before YCB runs within equal cost, so each process switches
-    dataset at most once.
+    moved aside (``ExistingRun(on_config_change="replace")``). Props runs
+    are scheduled before YCB runs within equal cost, so each process
+    switches dataset at most once.
     """
     from cmtouch.pretrain_plan import train_side_by_side
 

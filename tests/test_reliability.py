@@ -406,14 +406,14 @@ def test_nan_in_a_training_episode_is_named(tmp_path):
     import pytest
 
     from cmtouch.data.synthetic import synthetic_paired_episodes
-    from cmtouch.train import EpisodeBatches
+    from cmtouch.train import EpisodeBatches, PretrainConfig
 
     eps = synthetic_paired_episodes(3, 12, seed=0, image_size=16)
     eps[1]["shadowhand_motor/joints_vel"] = np.array(eps[1]["shadowhand_motor/joints_vel"], dtype=np.float32)
     eps[1]["shadowhand_motor/joints_vel"][4, 2] = np.nan
     eps[1]["episode_index"] = 17
     with pytest.raises(ValueError, match=r"episode_index 17 .*NaN/Inf"):
-        EpisodeBatches(eps, 2, 8, 4)
+        EpisodeBatches(eps, PretrainConfig(batch_size=2, seq_len=8, vision_steps=4))
 
 
 # --------------------------------------------------------------------------
@@ -665,7 +665,7 @@ def test_weights_that_are_not_finite_never_become_a_checkpoint(tmp_path):
 
     config = train.PretrainConfig(objective="cmc", out_dir=str(tmp_path), steps=1, batch_size=2, seq_len=8,
                                   vision_steps=2, prefetch=0)
-    source = train.EpisodeBatches(synthetic_paired_episodes(4, 8, 0), 2, 8, 2)
+    source = train.EpisodeBatches(synthetic_paired_episodes(4, 8, 0), config)
     run = train.Run(config, tmp_path, {}, torch.device("cpu"), train.DistInfo())
     state = run.restore(source, None)
     run.save(state, 0)  # finite: written

@@ -15,7 +15,7 @@ from cmtouch import train
 from cmtouch.data.schema import touch_input
 from cmtouch.data.synthetic import synthetic_paired_episodes
 from cmtouch.models.touch import Normalizer
-from cmtouch.train import EpisodeBatches, PretrainConfig, load_encoder, pretrain, read_loss_csv
+from cmtouch.train import EpisodeBatches, ExistingRun, PretrainConfig, load_encoder, pretrain, read_loss_csv
 
 torch.set_num_threads(1)
 
@@ -104,7 +104,7 @@ def test_keeps_only_recent_checkpoints(tmp_path: Path, episodes: list[dict]) -> 
 
 
 def test_episode_batches(episodes: list[dict]) -> None:
-    src = EpisodeBatches(episodes, batch_size=4, seq_len=10, vision_steps=3, seed=0)
+    src = EpisodeBatches(episodes, PretrainConfig(batch_size=4, seq_len=10, vision_steps=3))
     a, b, c = src.batch(5), src.batch(5), src.batch(6)
     assert torch.equal(a.touch, b.touch) and torch.equal(a.v_steps, b.v_steps)
     assert not torch.equal(a.v_steps, c.v_steps) or not torch.equal(a.touch, c.touch)
@@ -116,20 +116,21 @@ def test_episode_batches(episodes: list[dict]) -> None:
         start = int(np.flatnonzero((t_all[:, None, :] == a.touch[i, 0].numpy()).all(-1))[0])
         np.testing.assert_array_equal(a.touch[i].numpy(), t_all[start : start + 10])
         np.testing.assert_array_equal(a.frames[i].numpy(), ep["camera"][start + a.v_steps[i].numpy()])
-    full = EpisodeBatches(episodes, 2, 10, 0, seed=0).batch(0)
+    full = EpisodeBatches(episodes, PretrainConfig(batch_size=2, seq_len=10)).batch(0)
     assert torch.equal(full.v_steps, torch.arange(10).expand(2, 10))
     with pytest.raises(ValueError, match="seq_len"):
-        EpisodeBatches(episodes, 2, 20)
-    other_rank = EpisodeBatches(episodes, 4, 10, 3, seed=0, rank=1).batch(5)
+        EpisodeBatches(episodes, PretrainConfig(batch_size=2, seq_len=20))
+    other_rank = EpisodeBatches(episodes, PretrainConfig(batch_size=4, seq_len=10, vision_steps=3), rank=1).batch(5)
     assert not torch.equal(other_rank.touch, a.touch)
 
 
 def test_shuffled_pairs_take_frames_from_a_fixed_derangement(episodes: list[dict]) -> None:
-    paired = EpisodeBatches(episodes, 4, 10, 3, seed=0)
-    shuffled = EpisodeBatches(episodes, 4, 10, 3, seed=0, shuffled_pairs=True)
+    config = PretrainConfig(batch_size=4, seq_len=10, vision_steps=3)
+    paired = EpisodeBatches(episodes, config)
+    shuffled = EpisodeBatches(episodes, dataclasses.replace(config, shuffled_pairs=True))
     perm = shuffled.frame_source
     assert sorted(perm.tolist()) == list(range(len(episodes))) and not np.any(perm == np.arange(len(episodes)))
-    np.testing.assert_array_equal(perm, EpisodeBatches(episodes, 4, 10, 3, seed=0, shuffled_pairs=True).frame_source)
+    np.testing.assert_array_equal(perm, EpisodeBatches(episodes, dataclasses.replace(config, shuffled_pairs=True)).frame_source)
     a, b = paired.batch(3), shuffled.batch(3)
     # Same windows and steps; only where the frames come from differs.
     assert torch.equal(a.touch, b.touch) and torch.equal(a.v_steps, b.v_steps) and torch.equal(a.episodes, b.episodes)
@@ -139,7 +140,7 @@ def test_shuffled_pairs_take_frames_from_a_fixed_derangement(episodes: list[dict
         start = int(np.flatnonzero((t_all[:, None, :] == b.touch[i, 0].numpy()).all(-1))[0])
         np.testing.assert_array_equal(b.frames[i].numpy(), episodes[int(perm[e])]["camera"][start + b.v_steps[i].numpy()])
     with pytest.raises(ValueError, match="shuffled_pairs"):
-        EpisodeBatches(episodes[:1], 1, 10, 3, shuffled_pairs=True)
+        EpisodeBatches(episodes[:1], PretrainConfig(batch_size=1, seq_len=10, vision_steps=3, shuffled_pairs=True))
 
 
 def test_config_validation() -> None:
@@ -238,7 +239,7 @@ def test_changed_config_is_moved_aside_not_lost(tmp_path):
     changed = PretrainConfig(**{**base, "seq_len": 10})
     with pytest.raises(ValueError, match="different config"):
         pretrain(changed, eps, progress=False)
-    pretrain(changed, eps, progress=False, on_config_change="replace")
+    pretrain(changed, eps, existing=ExistingRun(on_config_change="replace"), progress=False)
     assert list_checkpoints(tmp_path / "run.replaced-1")  # the old run is kept
     assert list_checkpoints(tmp_path / "run")
 

@@ -46,8 +46,8 @@ def test_cached_batches_equal_in_memory_batches(data_dir: Path, vision_steps: in
     cached = cached_train_episodes(data_dir, data_dir / ".frame-cache", [0, 2], 1, 3)
     assert [e["episode_index"] for e in cached] == [e["episode_index"] for e in ram]
     assert all(isinstance(e["camera"], CachedCamera) for e in cached)  # the frames stay on disk
-    old = EpisodeBatches(ram, 4, 10, vision_steps, seed=5, shuffled_pairs=shuffled)
-    new = EpisodeBatches(cached, 4, 10, vision_steps, seed=5, shuffled_pairs=shuffled)
+    config = PretrainConfig(batch_size=4, seq_len=10, vision_steps=vision_steps, seed=5, shuffled_pairs=shuffled)
+    old, new = EpisodeBatches(ram, config), EpisodeBatches(cached, config)
     for depth in (0, 1, 3):
         for step, batch in prefetched(new, 1, 9, depth, pin=False):
             assert _equal(old.batch(step), batch), (depth, step)
@@ -143,7 +143,8 @@ def test_a_killed_builders_leftover_is_removed(tmp_path: Path, data_dir: Path) -
 
 
 def test_a_held_batch_is_never_overwritten_by_the_prefetch_thread() -> None:
-    source = EpisodeBatches(synthetic_paired_episodes(5, 14, seed=0, image_size=16), 3, 10, 4, seed=0)
+    source = EpisodeBatches(synthetic_paired_episodes(5, 14, seed=0, image_size=16),
+                            PretrainConfig(batch_size=3, seq_len=10, vision_steps=4))
     for step, batch in prefetched(source, 1, 6, depth=2, pin=False):
         time.sleep(0.05)  # the thread runs ahead as far as it may
         assert _equal(batch, source.batch(step)), step

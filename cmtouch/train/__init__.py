@@ -30,12 +30,13 @@ from cmtouch.train.cli import main
 from cmtouch.train.config import PretrainConfig
 from cmtouch.train.curves import plot_loss_curve, read_loss_csv, write_loss_csv
 from cmtouch.train.distributed import DistInfo, init_distributed, resolve_precision
-from cmtouch.train.loop import DivergedError, Run, pretrain
+from cmtouch.train.loop import DivergedError, ExistingRun, Run, pretrain
 from cmtouch.train.model import CrossModalModel
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "TRAINING_CODE", "CrossModalModel", "DistInfo", "DivergedError", "EpisodeBatches", "HostBatch",
-    "PretrainConfig", "Run", "cached_train_episodes", "checkpoint_path", "derangement", "init_distributed", "list_checkpoints",
+    "CHECKPOINT_FORMAT", "TRAINING_CODE", "CrossModalModel", "DistInfo", "DivergedError", "EpisodeBatches", "ExistingRun",
+    "HostBatch", "PretrainConfig", "Run", "cached_train_episodes", "checkpoint_path", "derangement", "init_distributed",
+    "list_checkpoints",
     "load_checkpoint", "load_encoder", "load_train_episodes", "main", "pair_generator", "plot_loss_curve",
     "prefetched", "pretrain", "read_loss_csv", "resolve_precision", "run_identity", "write_loss_csv",
 ]

@@ -157,39 +157,24 @@ class EpisodeBatches:
     or a :class:`~cmtouch.data.framecache.CachedCamera` (frames on disk, read when drawn).
 
     Args:
-      episodes: episode dicts; each needs ``camera`` and the touch keys, length ≥ ``seq_len``.
-      batch_size: B.
-      seq_len: T; a random window of T steps is cut from each drawn episode.
-      vision_steps: K (0 = T).
-      seed: root seed.
+      episodes: episode dicts; each needs ``camera`` and ``config.touch_keys``, length ≥ ``config.seq_len``.
+      config: the run; only its batch fields are read: ``batch_size`` (B), ``seq_len`` (T: a random window of T
+        steps is cut from each drawn episode), ``k`` (K vision steps), ``seed`` (the root seed), ``touch_keys`` and
+        ``shuffled_pairs`` (the control of the cross-modal claim: episode ``e``'s window takes its frames from
+        episode ``derangement[e]``, :func:`derangement` fixed by ``seed``, same steps, so no touch step meets its
+        own frame).
       rank: distributed rank (a separate stream per rank).
-      touch_keys: keys of the touch input.
-      shuffled_pairs: the control of the cross-modal claim: episode ``e``'s window takes its frames from episode
-        ``derangement[e]`` (:func:`derangement`, fixed by ``seed``; same steps), so no touch step meets its own frame.
     """
 
-    def __init__(
-        self,
-        episodes: Sequence[Mapping[str, Any]],
-        batch_size: int,
-        seq_len: int,
-        vision_steps: int = 0,
-        seed: int = 0,
-        rank: int = 0,
-        touch_keys: Sequence[str] = TOUCH_INPUT_KEYS,
-        shuffled_pairs: bool = False,
-    ) -> None:
+    def __init__(self, episodes: Sequence[Mapping[str, Any]], config: PretrainConfig, rank: int = 0) -> None:
         if not episodes:
             raise ValueError("EpisodeBatches: no episodes")
-        self.batch_size, self.seq_len = int(batch_size), int(seq_len)
-        self.k = int(vision_steps) or self.seq_len
-        if not 1 <= self.k <= self.seq_len:
-            raise ValueError(f"EpisodeBatches: vision_steps must be in [0, {self.seq_len}], got {vision_steps}")
-        self.seed, self.rank = int(seed), int(rank)
+        self.batch_size, self.seq_len, self.k = config.batch_size, config.seq_len, config.k
+        self.seed, self.rank = config.seed, int(rank)
         self.touch: list[np.ndarray] = []
         self.camera: list[Any] = []  # uint8 [T, H, W, 3] arrays or CachedCameras
         for i, ep in enumerate(episodes):
-            t, cam = _checked_episode(i, ep, touch_keys, self.seq_len)
+            t, cam = _checked_episode(i, ep, config.touch_keys, self.seq_len)
             self.touch.append(t)
             self.camera.append(cam)
         self.frame_shape = tuple(self.camera[0].shape[1:])
@@ -198,7 +183,7 @@ class EpisodeBatches:
         if len({t.dtype for t in self.touch}) != 1:
             raise ValueError("EpisodeBatches: episodes disagree on the touch input's dtype")
         self.frame_source = np.arange(len(self.camera))
-        if shuffled_pairs:
+        if config.shuffled_pairs:
             lengths = {len(c) for c in self.camera}
             if len(self.camera) < 2 or len(lengths) != 1:
                 raise ValueError("EpisodeBatches: shuffled_pairs needs >= 2 episodes of one length, got "
@@ -399,8 +384,7 @@ def frame_cache_dir(config: PretrainConfig) -> Path:
 
 def batch_source(config: PretrainConfig, episodes: Sequence[Mapping[str, Any]], rank: int) -> EpisodeBatches:
     """The run's batches of ``episodes`` (:func:`training_episodes`) for ``rank``; the frames must be ``config.image_size``."""
-    source = EpisodeBatches(episodes, config.batch_size, config.seq_len, config.vision_steps,
-                            config.seed, rank, config.touch_keys, config.shuffled_pairs)
+    source = EpisodeBatches(episodes, config, rank)
     if source.frame_shape != (config.image_size, config.image_size, 3):
         raise ValueError(f"pretrain: frames are {source.frame_shape}, config.image_size is {config.image_size}")
     return source

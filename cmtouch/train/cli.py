@@ -13,7 +13,7 @@ import sys
 from cmtouch.train.arguments import Flag, add_config_arguments, config_values
 from cmtouch.train.config import PretrainConfig
 from cmtouch.train.distributed import die_with_launcher
-from cmtouch.train.loop import DivergedError, pretrain
+from cmtouch.train.loop import DivergedError, ExistingRun, pretrain
 
 # A run named on the command line says what it trains, for how long and where: no default for these.
 REQUIRED = ("objective", "steps", "out_dir")
@@ -60,8 +60,8 @@ def main(argv: list[str] | None = None) -> int:
             from cmtouch.data.synthetic import synthetic_paired_episodes
 
             episodes = synthetic_paired_episodes(args.synthetic, config.seq_len, config.seed)
-        path = pretrain(config, episodes, resume=not args.no_resume, progress=not args.no_progress,
-                        verify=not args.no_verify)
+        path = pretrain(config, episodes, existing=ExistingRun(resume=not args.no_resume),
+                        progress=not args.no_progress, verify=not args.no_verify)
     except (ValueError, FileNotFoundError, argparse.ArgumentTypeError, LockedError) as e:
         print(f"cmtouch pretrain: error: {e}", file=sys.stderr, flush=True)
         return 2

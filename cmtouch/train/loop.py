@@ -13,6 +13,7 @@ import contextlib
 import math
 import time
 from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -40,14 +41,33 @@ from cmtouch.train.model import CrossModalModel
 from cmtouch.train.rundir import locked_run_dir
 
 
+@dataclass(frozen=True)
+class ExistingRun:
+    """What :func:`pretrain` does with the checkpoints already in ``config.out_dir``.
+
+    Attributes:
+      resume: continue from the newest checkpoint (a run whose final checkpoint exists returns at once);
+        False starts over (the old run is moved aside).
+      on_config_change: when they are of a different config, data or code: ``"error"`` raises; ``"replace"``
+        moves the old directory aside to ``<out_dir>.replaced-<n>`` (nothing is deleted) and trains afresh —
+        what the pipeline does when a preset's parameters change.
+    """
+
+    resume: bool = True
+    on_config_change: str = "error"
+
+    def __post_init__(self) -> None:
+        if self.on_config_change not in ("error", "replace"):
+            raise ValueError(f"on_config_change must be 'error' or 'replace', not {self.on_config_change!r}")
+
+
 def pretrain(
     config: PretrainConfig,
     episodes: Sequence[Mapping[str, Any]] | None = None,
     *,
-    resume: bool = True,
+    existing: ExistingRun = ExistingRun(),
     progress: bool = True,
     distributed: bool | None = None,
-    on_config_change: str = "error",
     verify: bool = True,
 ) -> Path:
     """Runs (or resumes) pretraining and returns the final checkpoint.
@@ -57,21 +77,18 @@ def pretrain(
       episodes: training episodes in memory; None reads ``config.data_dir``'s train split with its frames in
         the dataset's frame cache (``cached_train_episodes``; built on first use, host memory bounded).
         Either way, only pass the train split: the touch normaliser's stats come from these episodes.
-      resume: continue from the newest checkpoint in ``out_dir`` (a run whose final checkpoint exists
-        returns at once); False starts over (the old run is moved aside).
+      existing: what to do with a run already in ``out_dir`` (default: resume it, refuse a changed one).
       progress: show a tqdm bar.
       distributed: None joins a torchrun group when WORLD_SIZE > 1; True forces it.
-      on_config_change: when ``out_dir`` holds checkpoints of a different config, data or code: ``"error"``
-        (default) raises; ``"replace"`` moves the old directory aside to ``<out_dir>.replaced-<n>`` (nothing
-        is deleted) and trains afresh — what the pipeline does when a preset's parameters change.
       verify: check the dataset's shards against their manifest sha256s (False: trust them, for huge data
         already verified; the run's identity still comes from the manifest's digests).
 
     Returns:
       Path of the checkpoint at ``config.steps``.
     """
-    _check_inputs(config, episodes, on_config_change)
-    with locked_run_dir(config, resume=resume, on_config_change=on_config_change, verify=verify) as run_dir:
+    _check_inputs(config, episodes)
+    with locked_run_dir(config, resume=existing.resume, on_config_change=existing.on_config_change,
+                        verify=verify) as run_dir:
         if run_dir.finished:
             return run_dir.final
         # The frame cache is opened (the first rank to get here builds it; the others wait for it) before the
@@ -99,10 +116,8 @@ class DivergedError(FloatingPointError):
     """
 
 
-def _check_inputs(config: PretrainConfig, episodes: Sequence[Mapping[str, Any]] | None, on_config_change: str) -> None:
+def _check_inputs(config: PretrainConfig, episodes: Sequence[Mapping[str, Any]] | None) -> None:
     """Refuses a call that cannot run, before anything is read or written."""
-    if on_config_change not in ("error", "replace"):
-        raise ValueError(f"on_config_change must be 'error' or 'replace', not {on_config_change!r}")
     if episodes is None and config.data_dir is None:
         raise ValueError("pretrain: pass episodes or set config.data_dir")
 
