@@ -14,7 +14,7 @@ import matplotlib
 matplotlib.use("Agg")
 import pandas as pd  # noqa: E402
 
-from cmtouch.evaluate.informativeness import plot_curves  # noqa: E402
+from cmtouch.evaluate.informativeness import PlotOptions, plot_curves  # noqa: E402
 from cmtouch.files import save_figure  # noqa: E402
 
 #: (CSV under the runs folder, label, style) — every curve is a 48 × 110 run.
@@ -35,11 +35,11 @@ def main(runs: str) -> None:
             print(f"skipping {path} (not measured here)")
             continue
         curves.append((label, pd.read_csv(path), style))
-    fig = plot_curves(curves, 1 / 48, chance_label="chance (48 classes)",
-                      chance_style={"color": "grey", "ls": ":", "lw": 1}, percent=True,
-                      reference=("paper (props few-shot)", PAPER), goal=(0.80, 1.0),
-                      title="48 props: touch-only classifier by episodes per class", figsize=(5.0, 3.4),
-                      marker_size=4, legend={"fontsize": 7, "loc": "upper left"})
+    fig = plot_curves(curves, 1 / 48, PlotOptions(
+        chance_label="chance (48 classes)", chance_style={"color": "grey", "ls": ":", "lw": 1}, percent=True,
+        reference=("paper (props few-shot)", PAPER), goal=(0.80, 1.0),
+        title="48 props: touch-only classifier by episodes per class", figsize=(5.0, 3.4),
+        marker_size=4, legend={"fontsize": 7, "loc": "upper left"}))
     fig.tight_layout()
     save_figure(fig, Path(__file__).with_name("informativeness_props48"))
 

@@ -54,8 +54,8 @@ def test_plot_curves_means_over_seeds_and_draws_every_part(tmp_path):
     line = ax.lines[0]
     assert list(line.get_xdata()) == [1, 10] and np.allclose(line.get_ydata(), [0.3, 0.7])
     assert ax.get_xscale() == "log" and [t.get_text() for t in ax.get_legend().get_texts()] == ["raw", "chance"]
-    fig = ev_inf.plot_curves([("raw", curve, "o-")], 0.1, percent=True, reference=("paper", {1: 0.5}),
-                             goal=(0.8, 1.0), title="t", marker_size=4)
+    fig = ev_inf.plot_curves([("raw", curve, "o-")], 0.1, ev_inf.PlotOptions(
+        percent=True, reference=("paper", {1: 0.5}), goal=(0.8, 1.0), title="t", marker_size=4))
     ax = fig.axes[0]
     assert np.allclose(ax.lines[0].get_ydata(), [30, 70]) and ax.get_ylim() == (0, 100)
     assert list(ax.lines[1].get_ydata()) == [50] and np.allclose(ax.lines[2].get_ydata(), 10)
@@ -67,7 +67,8 @@ def test_plot_curves_chance_line_is_dotted_black_unless_styled():
     chance = ev_inf.plot_curves([("raw", curve, "o-")], 0.1).axes[0].lines[-1]
     assert chance.get_linestyle() == ":" and matplotlib.colors.to_hex(chance.get_color()) == "#000000"
     # The CLI and docs/informativeness_figure.py keep the grey line their figures always had.
-    styled = ev_inf.plot_curves([("raw", curve, "o-")], 0.1, chance_style={"color": "grey", "ls": ":", "lw": 1})
+    styled = ev_inf.plot_curves([("raw", curve, "o-")], 0.1,
+                                ev_inf.PlotOptions(chance_style={"color": "grey", "ls": ":", "lw": 1}))
     chance = styled.axes[0].lines[-1]
     assert matplotlib.colors.to_hex(chance.get_color()) == "#808080" and chance.get_linewidth() == 1
     assert chance.get_linestyle() == ":" and chance.get_label() == "chance"
@@ -79,13 +80,14 @@ def test_informativeness_curve_on_separable_data():
     x = rng.normal(size=(24, 6, 63)).astype(np.float32)
     x[labels == 7] += 2.0  # class 7 is shifted in every input
     data = {"inputs": x, "labels": labels, "index": np.tile(np.arange(12), 2)}
-    df = ev_inf.informativeness_curve(data, shots=(1, 2), n_test=4, classifier="raw", raw_steps=200)
+    raw = ev_inf.ClassifierRecipe(classifier="raw", raw_steps=200)
+    df = ev_inf.informativeness_curve(data, shots=(1, 2), n_test=4, recipe=raw)
     assert list(df["shots"]) == [1, 2] and (df["n_classes"] == 2).all()
     assert df["accuracy"].iloc[-1] == 1.0
     with pytest.raises(ValueError, match="shots"):
-        ev_inf.informativeness_curve(data, shots=(20,), n_test=4, classifier="raw")
+        ev_inf.informativeness_curve(data, shots=(20,), n_test=4, recipe=raw)
     with pytest.raises(ValueError, match="classifier"):
-        ev_inf.informativeness_curve(data, classifier="svm")
+        ev_inf.ClassifierRecipe(classifier="svm")
 
 
 @pytest.mark.slow  # collects and trains the informativeness probes (~7 s)

@@ -18,6 +18,7 @@ stored episodes (a collected dataset). :func:`plot_curves` draws it (notebook
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -92,16 +93,35 @@ def split_train_test(labels: np.ndarray, index: np.ndarray, n_test: int) -> tupl
     return np.flatnonzero(~test), np.flatnonzero(test)
 
 
+@dataclass(frozen=True)
+class ClassifierRecipe:
+    """The classifier of :func:`informativeness_curve` and how it is trained.
+
+    Attributes:
+      classifier: ``"encoder"`` (touch encoder + MLP from scratch) or ``"raw"`` (raw-feature MLP).
+      encoder_steps: optimisation steps of the encoder classifier.
+      lr: Adam learning rate.
+      time_stride: keep every ``time_stride``-th step (encoder only; 1 = all).
+      raw_steps: optimisation steps of the raw-feature MLP.
+    """
+
+    classifier: str = "encoder"
+    encoder_steps: int = 600
+    lr: float = 1e-3
+    time_stride: int = 1
+    raw_steps: int = 2000
+
+    def __post_init__(self) -> None:
+        if self.classifier not in ("encoder", "raw"):
+            raise ValueError(f"unknown classifier {self.classifier!r}; valid: encoder, raw")
+
+
 def informativeness_curve(
     data: Mapping[str, np.ndarray],
     shots: Sequence[int] = (1, 10, 100),
     n_test: int = 10,
-    classifier: str = "encoder",
     seeds: Sequence[int] = (0,),
-    encoder_steps: int = 600,
-    lr: float = 1e-3,
-    time_stride: int = 1,
-    raw_steps: int = 2000,
+    recipe: ClassifierRecipe = ClassifierRecipe(),
 ) -> pd.DataFrame:
     """Test accuracy of a supervised touch-only classifier by episodes per class.
 
@@ -109,30 +129,25 @@ def informativeness_curve(
       data: ``inputs``, ``labels``, ``index`` (module doc).
       shots: training episodes per class (the first k train episodes of each class).
       n_test: test episodes per class (indices 0..n_test-1, never trained on).
-      classifier: ``"encoder"`` (touch encoder + MLP from scratch) or ``"raw"``.
       seeds: classifier seeds (init and minibatch order).
-      encoder_steps: optimisation steps of the encoder classifier.
-      lr: Adam learning rate.
-      time_stride: keep every ``time_stride``-th step (encoder only; 1 = all).
-      raw_steps: optimisation steps of the raw-feature MLP.
+      recipe: the classifier and its training.
 
     Returns:
-      Rows of (shots, seed, accuracy, n_train, n_test, n_classes, chance).
+      Rows of (shots, seed, accuracy, n_train, n_test, n_classes, chance, classifier).
     """
     from cmtouch.evaluate.fewshot import FewShotConfig, FrozenTask
 
-    if classifier not in ("encoder", "raw"):
-        raise ValueError(f"unknown classifier {classifier!r}; valid: encoder, raw")
+    classifier, lr = recipe.classifier, recipe.lr
     labels, index = np.asarray(data["labels"]), np.asarray(data["index"])
     classes = np.unique(labels)
     remap = {c: i for i, c in enumerate(classes)}
     y_all = np.array([remap[c] for c in labels])
     train_idx, test_idx = split_train_test(labels, index, n_test)
-    x = np.asarray(data["inputs"], np.float32)[:, ::time_stride]
+    x = np.asarray(data["inputs"], np.float32)[:, ::recipe.time_stride]
     if classifier == "raw":
-        cfg = FewShotConfig(lr=lr, steps=raw_steps, val_fraction=0.0, batch_size=256, num_threads=1)
+        cfg = FewShotConfig(lr=lr, steps=recipe.raw_steps, val_fraction=0.0, batch_size=256, num_threads=1)
     else:
-        cfg = FewShotConfig(lr=lr, encoder_steps=encoder_steps, encoder_batch_size=32, val_fraction=0.0,
+        cfg = FewShotConfig(lr=lr, encoder_steps=recipe.encoder_steps, encoder_batch_size=32, val_fraction=0.0,
                             num_threads=1)  # one thread: no oversubscription stalls
     rows = []
     for k in shots:
@@ -173,27 +188,12 @@ def _classify(task: FrozenTask, classifier: str, cfg: FewShotConfig) -> float:
 # The figure
 # ---------------------------------------------------------------------------
 
-def plot_curves(
-    curves: Sequence[tuple[str, pd.DataFrame, str]],
-    chance: float,
-    *,
-    chance_label: str = "chance",
-    chance_style: Mapping[str, Any] | None = None,
-    percent: bool = False,
-    reference: tuple[str, Mapping[int, float]] | None = None,
-    goal: tuple[float, float] | None = None,
-    title: str | None = None,
-    figsize: tuple[float, float] = (4.5, 3.0),
-    marker_size: float | None = None,
-    legend: Mapping[str, Any] | None = None,
-) -> Figure:
-    """Test accuracy by training episodes per class (log scale), one line per curve.
+@dataclass(frozen=True)
+class PlotOptions:
+    """How :func:`plot_curves` draws its figure.
 
-    Args:
-      curves: (label, :func:`informativeness_curve` rows, matplotlib format
-        such as ``"o-"``) per line; a shot's accuracy is the mean over its seeds.
-      chance: the chance accuracy (0–1), a horizontal line.
-      chance_label: its legend entry.
+    Attributes:
+      chance_label: the chance line's legend entry.
       chance_style: keyword arguments of its ``Axes.axhline`` (None: dotted black, ``{"ls": ":", "c": "k"}``).
       percent: accuracy in percent on a 0–100 axis (else 0–1, axis fitted to the data).
       reference: (label, {shots: accuracy}) drawn as black stars, e.g. the paper's numbers.
@@ -202,32 +202,56 @@ def plot_curves(
       figsize: figure size in inches.
       marker_size: the curves' marker size (None: matplotlib's).
       legend: keyword arguments of ``Axes.legend`` (e.g. ``fontsize``, ``loc``).
+    """
+
+    chance_label: str = "chance"
+    chance_style: Mapping[str, Any] | None = None
+    percent: bool = False
+    reference: tuple[str, Mapping[int, float]] | None = None
+    goal: tuple[float, float] | None = None
+    title: str | None = None
+    figsize: tuple[float, float] = (4.5, 3.0)
+    marker_size: float | None = None
+    legend: Mapping[str, Any] | None = None
+
+
+def plot_curves(curves: Sequence[tuple[str, pd.DataFrame, str]], chance: float,
+                options: PlotOptions = PlotOptions()) -> Figure:
+    """Test accuracy by training episodes per class (log scale), one line per curve.
+
+    Args:
+      curves: (label, :func:`informativeness_curve` rows, matplotlib format
+        such as ``"o-"``) per line; a shot's accuracy is the mean over its seeds.
+      chance: the chance accuracy (0–1), a horizontal line.
+      options: labels, styles and extras of the figure.
 
     Returns:
       The matplotlib figure (save it with :func:`cmtouch.files.save_figure`).
     """
     import matplotlib.pyplot as plt
 
-    scale = 100 if percent else 1
-    fig, ax = plt.subplots(figsize=figsize)
-    marker: dict[str, Any] = {"ms": marker_size} if marker_size is not None else {}
+    o = options
+    scale = 100 if o.percent else 1
+    fig, ax = plt.subplots(figsize=o.figsize)
+    marker: dict[str, Any] = {"ms": o.marker_size} if o.marker_size is not None else {}
     for label, curve, style in curves:
         mean = curve.groupby("shots")["accuracy"].mean()
         ax.plot(mean.index, scale * mean.values, style, label=label, **marker)
-    if reference is not None:
-        name, points = reference
+    if o.reference is not None:
+        name, points = o.reference
         ax.plot(list(points), [scale * v for v in points.values()], "k*", ms=9, label=name)
-    ax.axhline(scale * chance, **(chance_style if chance_style is not None else {"ls": ":", "c": "k"}), label=chance_label)
-    if goal is not None:
-        ax.axhspan(scale * goal[0], scale * goal[1], color="tab:green", alpha=0.07)
+    ax.axhline(scale * chance, **(o.chance_style if o.chance_style is not None else {"ls": ":", "c": "k"}),
+               label=o.chance_label)
+    if o.goal is not None:
+        ax.axhspan(scale * o.goal[0], scale * o.goal[1], color="tab:green", alpha=0.07)
     ax.set_xscale("log")
     ax.set_xlabel("training episodes per class")
-    ax.set_ylabel("test accuracy (%)" if percent else "test accuracy")
-    if percent:
+    ax.set_ylabel("test accuracy (%)" if o.percent else "test accuracy")
+    if o.percent:
         ax.set_ylim(0, 100)
-    if title is not None:
-        ax.set_title(title, fontsize=9)
-    ax.legend(**(legend or {}))
+    if o.title is not None:
+        ax.set_title(o.title, fontsize=9)
+    ax.legend(**(o.legend or {}))
     return fig
 
 
@@ -262,9 +286,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.time()
     data = generate_episodes(cfg, classes, a.per_class, workers=a.workers, cache_dir=out / "cache")
     t1 = time.time()
-    curve = informativeness_curve(data, shots=shots, n_test=a.test, classifier=a.classifier,
-                                  seeds=range(a.seeds), encoder_steps=a.encoder_steps,
-                                  time_stride=a.time_stride)
+    recipe = ClassifierRecipe(classifier=a.classifier, encoder_steps=a.encoder_steps, time_stride=a.time_stride)
+    curve = informativeness_curve(data, shots=shots, n_test=a.test, seeds=range(a.seeds), recipe=recipe)
     t2 = time.time()
     k = data["contacts"].sum(-1)
     curve["frac_ge1"], curve["frac_ge3"] = float(np.mean(k >= 1)), float(np.mean(k >= 3))
@@ -276,9 +299,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     matplotlib.use("Agg")
     fig = plot_curves([(f"{a.classifier} classifier", curve, "o-")], 1 / len(classes),
-                      chance_style={"color": "grey", "ls": ":"},
-                      title=f"{a.dataset}: {len(classes)} classes, {a.policy} policy", figsize=(4.2, 3.0),
-                      legend={"fontsize": 8})
+                      PlotOptions(chance_style={"color": "grey", "ls": ":"}, figsize=(4.2, 3.0), legend={"fontsize": 8},
+                                  title=f"{a.dataset}: {len(classes)} classes, {a.policy} policy"))
     fig.tight_layout()
     save_figure(fig, stem)
     print(curve.groupby("shots")["accuracy"].agg(["mean", "std", "count"]).to_string())
@@ -296,9 +318,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--per-class", type=int, required=True, help="episodes per class (test + train)")
     p.add_argument("--test", type=int, default=10, help="test episodes per class (indices 0..test-1)")
     p.add_argument("--shots", default="1,10,100", help="training episodes per class, comma-separated")
-    p.add_argument("--classifier", default="encoder", choices=("encoder", "raw"))
-    p.add_argument("--encoder-steps", type=int, default=600)
-    p.add_argument("--time-stride", type=int, default=1, help="encoder classifier: keep every k-th step (1 = all)")
+    p.add_argument("--classifier", default=ClassifierRecipe.classifier, choices=("encoder", "raw"))
+    p.add_argument("--encoder-steps", type=int, default=ClassifierRecipe.encoder_steps)
+    p.add_argument("--time-stride", type=int, default=ClassifierRecipe.time_stride,
+                   help="encoder classifier: keep every k-th step (1 = all)")
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--policy", default="mpo")
     p.add_argument("--policy-kwargs", default="{}", help="JSON of the policy's keyword arguments")
