@@ -9,6 +9,7 @@ from pathlib import Path
 
 import nbformat
 import pytest
+from notebook_builders import cmtouch_notebook, start_pipeline, write_sleeper
 
 from cmtouch import pipeline
 
@@ -16,11 +17,7 @@ from cmtouch import pipeline
 def test_stage_kernels_use_local_sockets_and_leave_nothing_behind(tmp_path, monkeypatch, capfd):
     notebooks = tmp_path / "notebooks"
     notebooks.mkdir()
-    nb = nbformat.v4.new_notebook(metadata={"kernelspec": {"name": "cmtouch", "language": "python",
-                                                           "display_name": "Python (cmtouch)"}})
-    nb.cells = [nbformat.v4.new_code_cell("x = 1", metadata={"tags": ["parameters"]}),
-                nbformat.v4.new_code_cell("print('x is', x)")]
-    nbformat.write(nb, notebooks / "hello.ipynb")
+    nbformat.write(cmtouch_notebook("x = 1", "print('x is', x)"), notebooks / "hello.ipynb")
     presets = tmp_path / "presets"
     presets.mkdir()
     (presets / "p.yaml").write_text("stages:\n  - notebook: hello.ipynb\n    parameters: {x: 7}\n")
@@ -39,46 +36,14 @@ def test_stage_kernels_use_local_sockets_and_leave_nothing_behind(tmp_path, monk
     assert set(Path(tempfile.gettempdir()).glob(mine)) == before   # sockets removed
 
 
-SLEEPER = '''
-import sys
-from pathlib import Path
-
-import nbformat
-
-from cmtouch import pipeline
-
-d = Path(sys.argv[1])
-notebooks, presets = d / "notebooks", d / "presets"
-notebooks.mkdir()
-presets.mkdir()
-nb = nbformat.v4.new_notebook(metadata={"kernelspec": {"name": "cmtouch", "language": "python",
-                                                       "display_name": "Python (cmtouch)"}})
-nb.cells = [nbformat.v4.new_code_cell("started = ''", metadata={"tags": ["parameters"]}),
-            nbformat.v4.new_code_cell(
-                "import os, time\\nfrom pathlib import Path\\nfrom ipykernel.connect import get_connection_file\\n"
-                "Path(started + '.tmp').write_text(f'{os.getpid()} {get_connection_file()}')\\n"
-                "os.replace(started + '.tmp', started)\\ntime.sleep(120)")]
-nbformat.write(nb, notebooks / "sleeper.ipynb")
-(presets / "p.yaml").write_text(f"stages:\\n  - notebook: sleeper.ipynb\\n    parameters: {{started: '{d / 'started'}'}}\\n")
-pipeline.NOTEBOOKS, pipeline.PRESETS = notebooks, presets
-sys.exit(pipeline.main(["--preset", "p", "--runs-dir", str(d / "runs"), "--figures-dir", str(d / "fig"),
-                        "--artifacts-dir", str(d / "art")]))
-'''
-
-
 @pytest.mark.slow  # a kernel started and killed (~8 s each)
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_ends_the_pipeline_in_one_line_and_leaves_no_kernel_socket_or_record(tmp_path, signum):
-    import subprocess
-    import sys
     import time
 
-    root = Path(__file__).resolve().parent.parent
-    (tmp_path / "sleeper.py").write_text(SLEEPER)
-    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.Popen([sys.executable, str(tmp_path / "sleeper.py"), str(tmp_path)], cwd=root, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     started = tmp_path / "started"
+    write_sleeper(tmp_path, f"stages:\n  - notebook: sleeper.ipynb\n    parameters: {{started: '{started}'}}\n")
+    proc = start_pipeline(tmp_path)
     try:
         deadline = time.monotonic() + 600  # a kernel starts in seconds; a starved CPU takes minutes
         while not started.exists() and proc.poll() is None and time.monotonic() < deadline:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import nbformat
 import pytest
+from notebook_builders import cmtouch_notebook, start_pipeline, write_sleeper
 
 from cmtouch import pipeline
 from cmtouch.pipeline.schedule import check_jobs, cpu_demand
@@ -50,13 +51,8 @@ def write_repo(tmp_path: Path, monkeypatch, threads: int = 1) -> Path:
     notebooks, presets, stamps = tmp_path / "notebooks", tmp_path / "presets", tmp_path / "stamps"
     for d in (notebooks, presets, stamps):
         d.mkdir()
-    nb = nbformat.v4.new_notebook(metadata={"kernelspec": {"name": "cmtouch", "language": "python",
-                                                           "display_name": "Python (cmtouch)"}})
-    nb.cells = [nbformat.v4.new_code_cell(f"label = ''\nother = ''\nwait = 30.0\nnum_threads = 0\n"
-                                          f"stamps = {str(stamps)!r}\nout_dir = None",
-                                          metadata={"tags": ["parameters"]}),
-                nbformat.v4.new_code_cell(STAMP_CELL)]
-    nbformat.write(nb, notebooks / "stamp.ipynb")
+    parameters = f"label = ''\nother = ''\nwait = 30.0\nnum_threads = 0\nstamps = {str(stamps)!r}\nout_dir = None"
+    nbformat.write(cmtouch_notebook(parameters, STAMP_CELL), notebooks / "stamp.ipynb")
     (presets / "p.yaml").write_text(PRESET.format(threads=threads))
     monkeypatch.setattr(pipeline, "NOTEBOOKS", notebooks)
     monkeypatch.setattr(pipeline, "PRESETS", presets)
@@ -242,49 +238,17 @@ def test_a_bad_jobs_value_is_one_line_and_dry_run_shows_the_waves(tmp_path, fake
     assert "[p] wave 1: a, b\n[p] wave 2: c\n" in out
 
 
-TWO_SLEEPERS = '''
-import sys
-from pathlib import Path
-
-import nbformat
-
-from cmtouch import pipeline
-
-d = Path(sys.argv[1])
-notebooks, presets = d / "notebooks", d / "presets"
-notebooks.mkdir()
-presets.mkdir()
-nb = nbformat.v4.new_notebook(metadata={"kernelspec": {"name": "cmtouch", "language": "python",
-                                                       "display_name": "Python (cmtouch)"}})
-nb.cells = [nbformat.v4.new_code_cell("started = ''\\nnum_threads = 0", metadata={"tags": ["parameters"]}),
-            nbformat.v4.new_code_cell(
-                "import os, time\\nfrom pathlib import Path\\nfrom ipykernel.connect import get_connection_file\\n"
-                "Path(started + '.tmp').write_text(f'{os.getpid()} {get_connection_file()}')\\n"
-                "os.replace(started + '.tmp', started)\\ntime.sleep(120)")]
-nbformat.write(nb, notebooks / "sleeper.ipynb")
-(presets / "p.yaml").write_text("stages:\\n" + "".join(
-    f"  - name: sleeper-{i}\\n    notebook: sleeper.ipynb\\n    parameters: {{started: '{d / str(i)}', num_threads: 1}}\\n"
-    for i in (1, 2)))
-pipeline.NOTEBOOKS, pipeline.PRESETS = notebooks, presets
-sys.exit(pipeline.main(["--preset", "p", "--runs-dir", str(d / "runs"), "--figures-dir", str(d / "fig"),
-                        "--artifacts-dir", str(d / "art"), "--jobs", "2"]))
-'''
-
-
 @pytest.mark.slow  # two kernels started and killed
 def test_sigterm_kills_every_kernel_that_runs_side_by_side_in_one_line(tmp_path):
     import os
     import signal
-    import subprocess
-    import sys
     import tempfile
 
-    root = Path(__file__).resolve().parent.parent
-    (tmp_path / "two.py").write_text(TWO_SLEEPERS)
-    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.Popen([sys.executable, str(tmp_path / "two.py"), str(tmp_path)], cwd=root, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     started = [tmp_path / "1", tmp_path / "2"]
+    write_sleeper(tmp_path, "stages:\n" + "".join(
+        f"  - name: sleeper-{i}\n    notebook: sleeper.ipynb\n    parameters: {{started: '{p}', num_threads: 1}}\n"
+        for i, p in enumerate(started, 1)))
+    proc = start_pipeline(tmp_path, "--jobs", "2")
     try:
         deadline = time.monotonic() + 600  # kernels start in seconds; a starved CPU takes minutes
         while not all(p.exists() for p in started) and proc.poll() is None and time.monotonic() < deadline:
