@@ -31,16 +31,17 @@ $PY benchmarks/train_throughput.py --device cuda --settings paper --variants opt
 $PY - "$out/fewshot.json" <<'EOF'
 import json, sys, time
 import numpy as np
-from cmtouch.evaluate.fewshot import FewShotConfig, fewshot_frozen
+from cmtouch.evaluate.fewshot import FewShotConfig, FrozenTask, fewshot_frozen
 rng = np.random.default_rng(0)
 means = rng.normal(size=(48, 256)).astype(np.float32)
 draw = lambda k: (means[np.repeat(np.arange(48), k)] + rng.normal(0, 2, (48 * k, 256))).astype(np.float32)
 xtr, xte = draw(5), draw(10)
 ytr, yte = np.repeat(np.arange(48), 5), np.repeat(np.arange(48), 10)
 config = FewShotConfig(steps=300, lr=1e-3, batch_size=64, patience=3, device="cuda")
-fewshot_frozen(xtr, ytr, xte, yte, 48, config=config, seed=0)  # warm-up
+task = FrozenTask(xtr, ytr, xte, yte, 48, seed=0)
+fewshot_frozen(task, config=config)  # warm-up
 start = time.perf_counter()
-result = fewshot_frozen(xtr, ytr, xte, yte, 48, config=config, seed=0)
+result = fewshot_frozen(task, config=config)
 seconds = time.perf_counter() - start
 json.dump({"seconds": seconds, "accuracy": result.accuracy, "steps": result.steps}, open(sys.argv[1], "w"), indent=1)
 print(f"few-shot fit on cuda: {seconds:.2f} s, accuracy {result.accuracy:.3f}")

@@ -526,14 +526,14 @@ class FitMeasure:
 
 def measure_fewshot(sizes: Sizes, shots: int) -> FitMeasure:
     """FLOPs and best time of one ``fewshot_frozen`` fit at the small preset's recipe."""
-    from cmtouch.evaluate.fewshot import FewShotConfig, fewshot_frozen
+    from cmtouch.evaluate.fewshot import FewShotConfig, FrozenTask, fewshot_frozen
 
     config = FewShotConfig(steps=sizes.fewshot_steps, lr=1e-3, batch_size=64, patience=3, num_threads=1)
-    xtr, ytr, xte, yte = fewshot_data(sizes, shots)
+    task = FrozenTask(*fewshot_data(sizes, shots), sizes.fewshot_classes, seed=0)
     results: list[Any] = []
 
     def fit() -> None:
-        results.append(fewshot_frozen(xtr, ytr, xte, yte, sizes.fewshot_classes, config=config, seed=0))
+        results.append(fewshot_frozen(task, config=config))
 
     flops, _ = count_flops(fit)
     seconds = best_seconds(fit, max(1, sizes.reps - 1))  # the counted fit was the warm-up

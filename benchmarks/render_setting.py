@@ -103,16 +103,19 @@ def score_both(work: Path, seeds: tuple[int, ...], steps: int, fewshot_seeds: in
     from cmtouch.evaluate import scaling
     from cmtouch.evaluate.fewshot import FewShotConfig
     from cmtouch.evaluate.run import load_pool
+    from cmtouch.evaluate.tasks import Protocol
     from cmtouch.pretrain_scaling import ScalingRun
 
     config = FewShotConfig(steps=300, lr=1e-3, batch_size=64, patience=3, pooling="mean", num_threads=1)
+    protocol = Protocol(shots=list(shots), seeds=fewshot_seeds, config=config)
     frames = []
     for s in SETTINGS:
         root = work / f"s{s}"
         pool = load_pool(root / "data", "props")
         runs = [ScalingRun("gen", "props", seed, steps) for seed in seeds]
-        feats = scaling.checkpoint_features(pool, runs, root, [0, steps], root / "features", pooling="mean")
-        res = scaling.score(pool, feats, shots=list(shots), seeds=fewshot_seeds, config=config, workers=workers)
+        checkpoints = scaling.KeptCheckpoints(runs, root, [0, steps])
+        feats = scaling.checkpoint_features(pool, checkpoints, root / "features", pooling="mean")
+        res = scaling.score(pool, feats, protocol, workers=workers)
         frames.append(res.assign(setting=s))
     return pd.concat(frames, ignore_index=True)
 

@@ -78,15 +78,15 @@ def test_feature_cache_is_keyed_by_the_weights_and_the_data(tmp_path):
     ckpt = tmp_path / "ckpt.pt"
     x = np.random.default_rng(2).normal(size=(6, 5, 63)).astype(np.float32)
     cache = tmp_path / "cache"
-    f1 = F.cached_features(enc, ckpt, x, cache, pooling="last")
+    f1 = F.cached_features(enc, ckpt, x, F.FeatureCache(cache), pooling="last")
     assert len(list(cache.glob("*.npz"))) == 1
     # Every pooling sits in the one entry; another data set is another entry.
-    np.testing.assert_array_equal(F.cached_features(enc, ckpt, x, cache, pooling="mean"), F.extract_features(enc, x, pooling="mean"))
-    F.cached_features(enc, ckpt, x + 1, cache, pooling="last")
+    np.testing.assert_array_equal(F.cached_features(enc, ckpt, x, F.FeatureCache(cache), pooling="mean"), F.extract_features(enc, x, pooling="mean"))
+    F.cached_features(enc, ckpt, x + 1, F.FeatureCache(cache), pooling="last")
     assert len(list(cache.glob("*.npz"))) == 2
     with torch.no_grad():  # new weights → a new key (never the stale features)
         enc.inp.weight.add_(1.0)
-    f4 = F.cached_features(enc, ckpt, x, cache, pooling="last")
+    f4 = F.cached_features(enc, ckpt, x, F.FeatureCache(cache), pooling="last")
     assert len(list(cache.glob("*.npz"))) == 3
     assert not np.allclose(f4, f1)
     assert not list(cache.glob("*.tmp"))
@@ -97,7 +97,7 @@ def test_feature_cache_is_keyed_by_the_weights_and_the_data(tmp_path):
 def test_separable_features_reach_full_accuracy():
     x, y = blobs(30, 5, 12, sep=6.0, seed=3)
     test = np.arange(y.size) % 3 == 0
-    r = FS.fewshot_frozen(x[~test], y[~test], x[test], y[test], 5, config=FAST, seed=0)
+    r = FS.fewshot_frozen(FS.FrozenTask(x[~test], y[~test], x[test], y[test], 5, seed=0), config=FAST)
     assert r.accuracy >= 0.98
     assert r.used_validation and r.n_train == (~test).sum()  # refit on all shots after early stopping
 
@@ -108,7 +108,7 @@ def test_shuffled_labels_reach_chance():
     rng = np.random.default_rng(0)
     y_shuffled = rng.permutation(y)
     test = np.arange(y.size) % 2 == 0
-    r = FS.fewshot_frozen(x[~test], y_shuffled[~test], x[test], y_shuffled[test], c, config=FAST, seed=0)
+    r = FS.fewshot_frozen(FS.FrozenTask(x[~test], y_shuffled[~test], x[test], y_shuffled[test], c, seed=0), config=FAST)
     assert abs(r.accuracy - 1 / c) < 0.12
 
 
@@ -116,8 +116,8 @@ def test_same_seed_same_result_and_one_shot_has_no_validation():
     x, y = blobs(10, 3, 6, sep=2.0, seed=5)
     one = np.array([np.flatnonzero(y == k)[0] for k in range(3)])
     rest = np.setdiff1d(np.arange(y.size), one)
-    r1 = FS.fewshot_frozen(x[one], y[one], x[rest], y[rest], 3, config=FAST, seed=11)
-    r2 = FS.fewshot_frozen(x[one], y[one], x[rest], y[rest], 3, config=FAST, seed=11)
+    r1 = FS.fewshot_frozen(FS.FrozenTask(x[one], y[one], x[rest], y[rest], 3, seed=11), config=FAST)
+    r2 = FS.fewshot_frozen(FS.FrozenTask(x[one], y[one], x[rest], y[rest], 3, seed=11), config=FAST)
     assert r1.accuracy == r2.accuracy and np.array_equal(r1.predictions, r2.predictions)
     assert not r1.used_validation and r1.steps == FAST.steps
 
@@ -126,7 +126,7 @@ def test_minibatch_training_works():
     x, y = blobs(20, 4, 8, sep=6.0, seed=6)
     test = np.arange(y.size) % 4 == 0
     cfg = FS.FewShotConfig(hidden=(32, 32), lr=3e-3, steps=200, batch_size=8, val_fraction=0.0)
-    r = FS.fewshot_frozen(x[~test], y[~test], x[test], y[test], 4, config=cfg, seed=0)
+    r = FS.fewshot_frozen(FS.FrozenTask(x[~test], y[~test], x[test], y[test], 4, seed=0), config=cfg)
     assert r.accuracy >= 0.95 and not r.used_validation
 
 
@@ -141,9 +141,9 @@ def test_validation_split_is_stratified_and_inside_training():
 def test_bad_labels_are_rejected():
     x, y = blobs(5, 2, 3, sep=1.0, seed=0)
     with pytest.raises(ValueError, match="labels"):
-        FS.fewshot_frozen(x, y + 5, x, y, 2, config=FAST)
+        FS.fewshot_frozen(FS.FrozenTask(x, y + 5, x, y, 2), config=FAST)
     with pytest.raises(ValueError, match="labels"):
-        FS.fewshot_frozen(x, y[:-1], x, y, 2, config=FAST)
+        FS.fewshot_frozen(FS.FrozenTask(x, y[:-1], x, y, 2), config=FAST)
 
 
 # ----------------------------------------------------------------------------- encoder paths
@@ -162,8 +162,8 @@ def test_scratch_encoder_learns_and_is_seeded():
     x, y = sequences(15, 3, 6, seed=7)
     test = np.arange(y.size) % 3 == 0
     cfg = FS.FewShotConfig(hidden=(32, 32), lr=3e-3, encoder_steps=60, encoder_batch_size=16, val_fraction=0.0)
-    r1 = FS.fewshot_encoder(ToyEncoder, x[~test], y[~test], x[test], y[test], 3, config=cfg, seed=1)
-    r2 = FS.fewshot_encoder(ToyEncoder, x[~test], y[~test], x[test], y[test], 3, config=cfg, seed=1)
+    r1 = FS.fewshot_encoder(ToyEncoder, FS.FrozenTask(x[~test], y[~test], x[test], y[test], 3, seed=1), config=cfg)
+    r2 = FS.fewshot_encoder(ToyEncoder, FS.FrozenTask(x[~test], y[~test], x[test], y[test], 3, seed=1), config=cfg)
     assert r1.accuracy >= 0.9
     assert np.array_equal(r1.predictions, r2.predictions)
 
@@ -176,7 +176,8 @@ def test_finetune_does_not_modify_the_pretrained_encoder():
     test = np.arange(y.size) % 2 == 0
     import copy
 
-    r = FS.fewshot_encoder(lambda: copy.deepcopy(pretrained), x[~test], y[~test], x[test], y[test], 2, config=FAST, seed=0)
+    task = FS.FrozenTask(x[~test], y[~test], x[test], y[test], 2, seed=0)
+    r = FS.fewshot_encoder(lambda: copy.deepcopy(pretrained), task, config=FAST)
     assert 0.0 <= r.accuracy <= 1.0
     for k, v in pretrained.state_dict().items():
         assert torch.equal(v, before[k])
@@ -196,10 +197,11 @@ def test_random_encoder_features_depend_only_on_seed():
 def test_linear_probe_and_knn_on_separable_and_shuffled():
     x, y = blobs(30, 4, 10, sep=5.0, seed=10)
     test = np.arange(y.size) % 3 == 0
-    for fn in (lambda *a: probes.linear_probe(*a, backend="torch"), lambda *a: probes.knn(*a, k=3)):
-        assert fn(x[~test], y[~test], x[test], y[test], 4).accuracy >= 0.98
+    task = FS.FrozenTask(x[~test], y[~test], x[test], y[test], 4)
+    assert probes.linear_probe(task, backend="torch").accuracy >= 0.98
+    assert probes.knn(task, k=3).accuracy >= 0.98
     ys = np.random.default_rng(1).permutation(y)
-    assert abs(probes.knn(x[~test], ys[~test], x[test], ys[test], 4, k=5).accuracy - 0.25) < 0.15
+    assert abs(probes.knn(FS.FrozenTask(x[~test], ys[~test], x[test], ys[test], 4), k=5).accuracy - 0.25) < 0.15
 
 
 def test_torch_logistic_regression_matches_sklearn_objective():
@@ -219,18 +221,18 @@ def test_knn_votes_by_cosine():
     train = np.array([[1.0, 0.0], [0.9, 0.1], [0.0, 1.0]])
     ytr = np.array([0, 0, 1])
     test = np.array([[10.0, 0.5], [0.1, 3.0]])  # scale must not matter
-    r = probes.knn(train, ytr, test, np.array([0, 1]), 2, k=1)
-    assert r.accuracy == 1.0
+    task = FS.FrozenTask(train, ytr, test, np.array([0, 1]), 2)
+    assert probes.knn(task, k=1).accuracy == 1.0
     with pytest.raises(ValueError, match="k must"):
-        probes.knn(train, ytr, test, np.array([0, 1]), 2, k=0)
+        probes.knn(task, k=0)
 
 
 @pytest.mark.skipif(not probes.sklearn_available(), reason="scikit-learn not installed")
 def test_sklearn_and_torch_probe_agree():
     x, y = blobs(20, 3, 6, sep=1.5, seed=12)
     test = np.arange(y.size) % 2 == 0
-    a = probes.linear_probe(x[~test], y[~test], x[test], y[test], 3, backend="sklearn")
-    b = probes.linear_probe(x[~test], y[~test], x[test], y[test], 3, backend="torch")
+    task = FS.FrozenTask(x[~test], y[~test], x[test], y[test], 3)
+    a, b = probes.linear_probe(task, backend="sklearn"), probes.linear_probe(task, backend="torch")
     assert np.mean(a.predictions == b.predictions) >= 0.97
 
 
@@ -286,8 +288,7 @@ def test_a_batched_group_ends_with_each_separate_fits_weights():
 def test_fewshot_frozen_many_equals_fewshot_frozen_task_by_task():
     tasks = _hard_tasks((1, 5, 10), 3)  # 1-shot: full batch, no validation; 5 and 10: carve, early stop, refit
     for config in (BATCHED, dataclasses.replace(BATCHED, refit=False), dataclasses.replace(BATCHED, batch_size=None)):
-        alone = [FS.fewshot_frozen(t.train_x, t.train_y, t.test_x, t.test_y, t.n_classes, config=config, seed=t.seed)
-                 for t in tasks]
+        alone = [FS.fewshot_frozen(t, config=config) for t in tasks]
         together = FS.fewshot_frozen_many(tasks, config=dataclasses.replace(config, fit_group=4))
         for a, b in zip(alone, together):
             assert np.array_equal(a.predictions, b.predictions) and a.accuracy == b.accuracy

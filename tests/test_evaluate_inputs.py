@@ -50,12 +50,12 @@ def _encoder(seed: int = 0) -> nn.Module:
 def test_every_pooling_comes_from_one_pass_and_equals_the_per_pooling_extraction(tmp_path: Path) -> None:
     x = np.random.default_rng(0).normal(size=(7, 6, 63)).astype(np.float32)
     enc = Counting(_encoder())
-    feats = F.cached_feature_set(enc, x, tmp_path, batch_size=4)
+    feats = F.cached_feature_set(enc, x, F.FeatureCache(tmp_path, batch_size=4))
     assert enc.calls == 2  # two batches of ≤ 4 episodes, once for all three poolings
     for p in F.POOLINGS:
         np.testing.assert_allclose(feats[p], F.extract_features(_encoder(), x, pooling=p), rtol=0, atol=1e-6)
     enc.calls = 0
-    again = F.cached_feature_set(enc, x, tmp_path)
+    again = F.cached_feature_set(enc, x, F.FeatureCache(tmp_path))
     assert enc.calls == 0 and all(np.array_equal(again[p], feats[p]) for p in F.POOLINGS)
 
 
@@ -63,11 +63,11 @@ def test_identical_weights_share_one_cache_entry(tmp_path: Path) -> None:
     x = np.random.default_rng(1).normal(size=(5, 4, 63)).astype(np.float32)
     a, b = _encoder(3), _encoder(3)
     assert F.weights_digest(a) == F.weights_digest(b) != F.weights_digest(_encoder(4))
-    F.cached_feature_set(a, x, tmp_path)
+    F.cached_feature_set(a, x, F.FeatureCache(tmp_path))
     # A second module with the same weights (another checkpoint file) is a hit: its forward never runs.
     calls: list[int] = []
     b.register_forward_hook(lambda *_: calls.append(1))
-    F.cached_feature_set(b, x, tmp_path, source="other.pt")
+    F.cached_feature_set(b, x, F.FeatureCache(tmp_path), source="other.pt")
     assert not calls and len(list(tmp_path.glob("*.npz"))) == 1
 
 
@@ -75,21 +75,21 @@ def test_identical_weights_share_one_cache_entry(tmp_path: Path) -> None:
 def test_a_broken_cache_file_is_named_and_recomputed(tmp_path: Path, capsys, content: bytes) -> None:
     x = np.random.default_rng(2).normal(size=(3, 4, 63)).astype(np.float32)
     enc = _encoder()
-    good = F.cached_feature_set(enc, x, tmp_path)
+    good = F.cached_feature_set(enc, x, F.FeatureCache(tmp_path))
     path = next(tmp_path.glob("*.npz"))
     path.write_bytes(content)
-    again = F.cached_feature_set(enc, x, tmp_path)
+    again = F.cached_feature_set(enc, x, F.FeatureCache(tmp_path))
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(path) in err[0] and "recomputing" in err[0]
     assert all(np.array_equal(again[p], good[p]) for p in F.POOLINGS)
-    assert F.cached_feature_set(enc, x, tmp_path)["mean"].shape == (3, 16)  # rewritten: now a clean hit
+    assert F.cached_feature_set(enc, x, F.FeatureCache(tmp_path))["mean"].shape == (3, 16)  # rewritten: now a clean hit
     assert not capsys.readouterr().err
 
 
 def test_non_finite_features_name_the_checkpoint(tmp_path: Path) -> None:
     x = np.full((2, 3, 63), np.nan, np.float32)
     with pytest.raises(ValueError, match="non-finite features.*runs/gen/ckpt-00000600.pt"):
-        F.cached_features(_encoder(), "runs/gen/ckpt-00000600.pt", x, tmp_path, pooling="last")
+        F.cached_features(_encoder(), "runs/gen/ckpt-00000600.pt", x, F.FeatureCache(tmp_path), pooling="last")
 
 
 # ----------------------------------------------------------------------------- a tiny study
@@ -156,7 +156,7 @@ def test_cross_uses_the_target_statistics_and_reports_the_source_rule(study: Pat
     enc = run.load_source_encoder(run.find_checkpoint(study / "pretrain", "cmc", "props", "all"))
     target = F.extract_features(enc.frozen(run.target_statistics(pool.inputs[~pool.is_test])), pool.inputs, pooling="mean")
     source = F.extract_features(enc.frozen(enc.source_stats), pool.inputs, pooling="mean")
-    cached = {F.cached_features(enc.frozen(s), "x", pool.inputs, out / "features", pooling="mean").tobytes()
+    cached = {F.cached_features(enc.frozen(s), "x", pool.inputs, F.FeatureCache(out / "features"), pooling="mean").tobytes()
               for s in (run.target_statistics(pool.inputs[~pool.is_test]), enc.source_stats)}
     assert cached == {target.tobytes(), source.tobytes()} and not np.allclose(target, source)
     # Every result row's test episodes are stored beside the CSV, and agree with its accuracy.

@@ -10,10 +10,9 @@ EVALUATE = CMTOUCH / "evaluate"
 
 # Public signatures over six parameters that notebooks, benchmarks and other tests call by keyword.
 WIDE_PUBLIC = {
-    "compute_curve.curve_results", "compute_curve.tsne_panels", "features.cached_feature_set",
-    "features.cached_features", "fewshot.fewshot_frozen", "fewshot.fewshot_encoder",
-    "informativeness.informativeness_curve", "informativeness.plot_curves", "probes.linear_probe", "probes.knn",
-    "run.run_experiment", "scaling.checkpoint_features", "scaling.score",
+    "compute_curve.curve_results", "compute_curve.tsne_panels",
+    "informativeness.informativeness_curve", "informativeness.plot_curves",
+    "run.run_experiment",
 }
 
 

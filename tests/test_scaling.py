@@ -132,16 +132,17 @@ def test_intervals_against_scipy() -> None:
 def test_scoring_side_by_side_gives_the_numbers_of_one_process(tmp_path: Path) -> None:
     from cmtouch.evaluate.fewshot import FewShotConfig
     from cmtouch.evaluate.run import load_pool
+    from cmtouch.evaluate.tasks import Protocol
 
     tiny_dataset(tmp_path / "data" / "props", "props", per_class=4)
     runs = ps.plan(["cmc"], [0], 2)
     ps.run_all(runs, PretrainConfig(**TINY), tmp_path, [0, 2], workers=1, report=lambda _: None)
     pool = load_pool(tmp_path / "data", "props")
-    feats = scaling.checkpoint_features(pool, runs, tmp_path, [0, 2], tmp_path / "cache", progress=False)
+    checkpoints = scaling.KeptCheckpoints(runs, tmp_path, [0, 2])
+    feats = scaling.checkpoint_features(pool, checkpoints, tmp_path / "cache", progress=False)
     assert set(feats) == {"cmc/props-seed0@0", "cmc/props-seed0@2"}
-    config = FewShotConfig(steps=10, lr=1e-3, batch_size=8)
-    kw = dict(shots=[1, 2], seeds=2, config=config, report=lambda _: None)
-    one, two = scaling.score(pool, feats, workers=1, **kw), scaling.score(pool, feats, workers=2, **kw)
+    protocol = Protocol(shots=[1, 2], seeds=2, config=FewShotConfig(steps=10, lr=1e-3, batch_size=8))
+    one, two = (scaling.score(pool, feats, protocol, workers=w, report=lambda _: None) for w in (1, 2))
     key = ["method", "shot", "seed"]
     pd.testing.assert_frame_equal(one.sort_values(key, ignore_index=True), two.sort_values(key, ignore_index=True))
     assert set(one["arm"]) == {"raw", "cmc"} and set(one["pretrain_step"]) == {-1, 0, 2}

@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 
 from cmtouch.evaluate import experiments as ex
-from cmtouch.evaluate.features import cached_feature_set, weights_digest
+from cmtouch.evaluate.features import FeatureCache, cached_feature_set, weights_digest
 from cmtouch.evaluate.fewshot import FewShotConfig
 from cmtouch.evaluate.run import find_checkpoint, load_pool, load_source_encoder, target_statistics, train_inputs
 from cmtouch.evaluate.scaling import PAPER_TOUCH_STEPS
@@ -109,7 +109,7 @@ def _kept_encoders(checkpoints: Path, objectives: Sequence[str], run: tuple[str,
             module = enc.frozen(stats)
             key = weights_digest(module)
             if key not in features:
-                feats = cached_feature_set(module, pool.inputs, cache, source=path, device=config.device)
+                feats = cached_feature_set(module, pool.inputs, FeatureCache(cache, device=config.device), source=path)
                 features[key] = ex.FrozenFeatures(feats[config.pooling])
             points.append((obj, step, enc.touch_steps, key))
         done(1)
@@ -174,7 +174,7 @@ def tsne_panels(data: Path, checkpoints: Path, objective: str, dataset: str, *, 
     for title, step in ((f"random encoder (step 0 of {objective})", 0), (f"{objective}, final checkpoint", None)):
         path = find_checkpoint(checkpoints, objective, dataset, "all", step, pretrain_seed)
         module = load_source_encoder(path).frozen(stats)
-        panels[title] = cached_feature_set(module, pool.inputs, cache, source=path)[pooling][test]
+        panels[title] = cached_feature_set(module, pool.inputs, FeatureCache(cache), source=path)[pooling][test]
     return panels, np.asarray(pool.object_id)[test]
 
 

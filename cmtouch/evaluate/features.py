@@ -24,6 +24,7 @@ unreadable file is named in one line and recomputed.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 import sys
@@ -43,6 +44,8 @@ from cmtouch.models.touch import TOUCH_INPUT_DIM
 POOLINGS: tuple[str, ...] = ("last", "mean", "last+mean")
 RAW_FEATURES: tuple[str, ...] = ("mean+max", "last")
 _CACHE_VERSION = 2  # 2: keyed by the weights digest, every pooling in one file
+#: Episodes per forward pass of a feature extraction unless the caller says otherwise.
+EXTRACT_BATCH_SIZE = 256
 
 
 def stack_touch_inputs(episodes: list[Mapping[str, Any]]) -> np.ndarray:
@@ -105,7 +108,7 @@ def extract_poolings(
     inputs: np.ndarray,
     *,
     poolings: Sequence[str] = POOLINGS,
-    batch_size: int = 256,
+    batch_size: int = EXTRACT_BATCH_SIZE,
     device: str | torch.device = "cpu",
     source: str | os.PathLike[str] = "",
 ) -> dict[str, np.ndarray]:
@@ -159,7 +162,7 @@ def extract_features(
     inputs: np.ndarray,
     *,
     pooling: str = "last",
-    batch_size: int = 256,
+    batch_size: int = EXTRACT_BATCH_SIZE,
     device: str | torch.device = "cpu",
     source: str | os.PathLike[str] = "",
 ) -> np.ndarray:
@@ -250,15 +253,28 @@ def _read_cache(path: Path, key: tuple[str, str, int], n_rows: int) -> dict[str,
     return {"last": last, "mean": mean, "last+mean": np.concatenate([last, mean], axis=1)}
 
 
+@dataclasses.dataclass(frozen=True)
+class FeatureCache:
+    """A feature cache: where its files live and how a miss is computed.
+
+    Attributes:
+      directory: directory of the ``.npz`` cache files.
+      batch_size: episodes per forward pass on a miss.
+      device: where the forward pass of a miss runs.
+    """
+
+    directory: str | os.PathLike[str]
+    batch_size: int = EXTRACT_BATCH_SIZE
+    device: str | torch.device = "cpu"
+
+
 def cached_feature_set(
     encoder: nn.Module,
     inputs: np.ndarray,
-    cache_dir: str | os.PathLike[str],
+    cache: FeatureCache,
     *,
     source: str | os.PathLike[str] = "",
     fingerprint: str | None = None,
-    batch_size: int = 256,
-    device: str | torch.device = "cpu",
 ) -> dict[str, np.ndarray]:
     """Every pooling of ``inputs`` under ``encoder``, from one forward pass, cached by the encoder's weights.
 
@@ -270,24 +286,23 @@ def cached_feature_set(
     Args:
       encoder: the frozen module ``[B, T, 63] → [B, T, F]`` (normaliser + encoder).
       inputs: ``[N, T, 63]`` touch inputs.
-      cache_dir: directory of ``.npz`` cache files.
+      cache: the cache directory and the forward pass of a miss.
       source: what the encoder is (its checkpoint path), named in errors.
       fingerprint: data fingerprint; default ``data_fingerprint(inputs)``.
-      batch_size, device: of the forward pass on a miss.
 
     Returns:
       pooling → float32 features for every pooling of ``POOLINGS``.
     """
     digest = weights_digest(encoder)
     fp = fingerprint if fingerprint is not None else data_fingerprint(inputs)
-    path = cache_path(cache_dir, digest, fp)
+    path = cache_path(cache.directory, digest, fp)
     key = (digest, fp, _CACHE_VERSION)
     if path.exists():
         hit = _read_cache(path, key, int(np.asarray(inputs).shape[0]))
         if hit is not None:
             return hit
-    feats = extract_poolings(encoder, inputs, poolings=("last", "mean"), batch_size=batch_size, device=device,
-                             source=source)
+    feats = extract_poolings(encoder, inputs, poolings=("last", "mean"), batch_size=cache.batch_size,
+                             device=cache.device, source=source)
     atomic_write_npz(path, {"last": feats["last"], "mean": feats["mean"], "weights_sha256": np.array(digest),
                             "fingerprint": np.array(fp), "version": np.array(_CACHE_VERSION)})
     return {**feats, "last+mean": np.concatenate([feats["last"], feats["mean"]], axis=1)}
@@ -297,15 +312,12 @@ def cached_features(
     encoder: nn.Module,
     checkpoint: str | os.PathLike[str],
     inputs: np.ndarray,
-    cache_dir: str | os.PathLike[str],
+    cache: FeatureCache,
     *,
     pooling: str = "last",
     fingerprint: str | None = None,
-    batch_size: int = 256,
-    device: str | torch.device = "cpu",
 ) -> np.ndarray:
     """One pooling of :func:`cached_feature_set` (``checkpoint`` names the encoder in errors)."""
     if pooling not in POOLINGS:
         raise ValueError(f"unknown pooling {pooling!r}; valid: {', '.join(POOLINGS)}")
-    return cached_feature_set(encoder, inputs, cache_dir, source=checkpoint, fingerprint=fingerprint,
-                              batch_size=batch_size, device=device)[pooling]
+    return cached_feature_set(encoder, inputs, cache, source=checkpoint, fingerprint=fingerprint)[pooling]

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from cmtouch.evaluate.features import POOLINGS, extract_features, pool
+from cmtouch.evaluate.features import EXTRACT_BATCH_SIZE, POOLINGS, extract_features, pool
 from cmtouch.evaluate.fit_loop import (
     FitJob,
     FitRecipe,
@@ -216,47 +216,18 @@ def _frozen_model(x: torch.Tensor, n_classes: int, config: FewShotConfig) -> nn.
     return nn.Sequential(Standardize.fit(x, config.standardize), mlp_classifier(x.shape[1], n_classes, config.hidden))
 
 
-def fewshot_frozen(
-    train_x: np.ndarray,
-    train_y: np.ndarray,
-    test_x: np.ndarray,
-    test_y: np.ndarray,
-    n_classes: int,
-    *,
-    config: FewShotConfig = FewShotConfig(),
-    seed: int = 0,
-) -> FewShotResult:
-    """MLP on frozen episode features (the main tables' recipe).
-
-    Args:
-      train_x: ``[n, F]`` features of the few-shot training episodes.
-      train_y: ``[n]`` labels in ``[0, n_classes)``.
-      test_x: ``[m, F]`` features of the test episodes.
-      test_y: ``[m]`` labels.
-      n_classes: c.
-      config: recipe.
-      seed: classifier init / minibatch / validation-carve seed.
-
-    Returns:
-      The ``FewShotResult``.
-    """
-    train_x, test_x = np.asarray(train_x), np.asarray(test_x)
-    train_y, test_y = np.asarray(train_y, dtype=np.int64), np.asarray(test_y, dtype=np.int64)
-    _check_frozen(train_x, train_y, test_x, test_y, n_classes)
-
-    def build(x: torch.Tensor) -> nn.Module:
-        return _frozen_model(x, n_classes, config)
-
-    task = FrozenTask(train_x, train_y, test_x, test_y, n_classes, seed)
-    return _run(build, task, steps=config.steps, batch_size=config.batch_size, config=config)
-
-
-# ----------------------------------------------------------------------------- many frozen-feature fits at once
-
-
 @dataclasses.dataclass(frozen=True)
 class FrozenTask:
-    """The inputs of one ``fewshot_frozen`` call (see there), for ``fewshot_frozen_many`` (and of one encoder fit)."""
+    """The data of one few-shot fit (``fewshot_frozen``, ``fewshot_encoder``) or probe (``cmtouch.evaluate.probes``).
+
+    Attributes:
+      train_x: ``[n, F]`` features of the few-shot training episodes (``[n, T, 63]`` touch inputs for ``fewshot_encoder``).
+      train_y: ``[n]`` labels in ``[0, n_classes)``.
+      test_x: ``[m, F]`` features of the test episodes (``[m, T, 63]`` touch inputs for ``fewshot_encoder``).
+      test_y: ``[m]`` labels.
+      n_classes: c.
+      seed: classifier init / minibatch / validation-carve seed (the probes are deterministic and ignore it).
+    """
 
     train_x: np.ndarray
     train_y: np.ndarray
@@ -264,6 +235,34 @@ class FrozenTask:
     test_y: np.ndarray
     n_classes: int
     seed: int = 0
+
+
+def fewshot_frozen(task: FrozenTask, *, config: FewShotConfig = FewShotConfig()) -> FewShotResult:
+    """MLP on frozen episode features (the main tables' recipe).
+
+    Args:
+      task: the features, labels, class count and seed.
+      config: recipe.
+
+    Returns:
+      The ``FewShotResult``.
+    """
+    task = _as_arrays(task)
+    _check_frozen(task.train_x, task.train_y, task.test_x, task.test_y, task.n_classes)
+
+    def build(x: torch.Tensor) -> nn.Module:
+        return _frozen_model(x, task.n_classes, config)
+
+    return _run(build, task, steps=config.steps, batch_size=config.batch_size, config=config)
+
+
+def _as_arrays(task: FrozenTask) -> FrozenTask:
+    """``task`` with its inputs as arrays and its labels as int64 arrays."""
+    return FrozenTask(np.asarray(task.train_x), np.asarray(task.train_y, dtype=np.int64), np.asarray(task.test_x),
+                      np.asarray(task.test_y, dtype=np.int64), task.n_classes, task.seed)
+
+
+# ----------------------------------------------------------------------------- many frozen-feature fits at once
 
 
 #: ``FewShotConfig`` fields a frozen-feature fit never reads (the features carry their pooling).
@@ -303,8 +302,7 @@ def fewshot_frozen_many(tasks: Sequence[FrozenTask], *, config: FewShotConfig = 
       One ``FewShotResult`` per task, in order.
     """
     if config.fit_group <= 1 or len(tasks) <= 1:
-        return [fewshot_frozen(t.train_x, t.train_y, t.test_x, t.test_y, t.n_classes, config=config, seed=t.seed)
-                for t in tasks]
+        return [fewshot_frozen(t, config=config) for t in tasks]
     configure_cpu(config.num_threads)
     dev = torch.device(config.device)
     prepared = [_prepare(t, config, dev) for t in tasks]
@@ -366,17 +364,8 @@ def _prepare(task: FrozenTask, config: FewShotConfig, dev: torch.device) -> _Pre
     return _Prepared(xt, yt, xs, tr, va, seed, fresh)
 
 
-def fewshot_encoder(
-    make_encoder: Callable[[], nn.Module],
-    train_inputs: np.ndarray,
-    train_y: np.ndarray,
-    test_inputs: np.ndarray,
-    test_y: np.ndarray,
-    n_classes: int,
-    *,
-    config: FewShotConfig = FewShotConfig(),
-    seed: int = 0,
-) -> FewShotResult:
+def fewshot_encoder(make_encoder: Callable[[], nn.Module], task: FrozenTask, *,
+                    config: FewShotConfig = FewShotConfig()) -> FewShotResult:
     """Encoder + MLP trained together on the few-shot labels.
 
     Scratch baseline: ``make_encoder`` builds a randomly initialised encoder
@@ -387,23 +376,18 @@ def fewshot_encoder(
     Args:
       make_encoder: factory of the encoder module ``[B, T, 63] → [B, T, F]``;
         must return a new module each call (it is trained in place).
-      train_inputs: ``[n, T, 63]`` touch inputs of the few-shot episodes.
-      train_y: ``[n]`` labels.
-      test_inputs: ``[m, T, 63]`` touch inputs of the test episodes.
-      test_y: ``[m]`` labels.
-      n_classes: c.
+      task: ``[n, T, 63]`` / ``[m, T, 63]`` touch inputs of the few-shot and test episodes, labels, class count, seed.
       config: recipe.
-      seed: init / minibatch / validation-carve seed.
 
     Returns:
       The ``FewShotResult``.
     """
-    train_inputs, test_inputs = np.asarray(train_inputs), np.asarray(test_inputs)
-    train_y, test_y = np.asarray(train_y, dtype=np.int64), np.asarray(test_y, dtype=np.int64)
-    check_xy(train_inputs, train_y, n_classes, "few-shot train")
-    check_xy(test_inputs, test_y, n_classes, "few-shot test")
-    if train_inputs.ndim != 3 or test_inputs.ndim != 3:
-        raise ValueError(f"touch inputs must be [N, T, D], got {train_inputs.shape} and {test_inputs.shape}")
+    task = _as_arrays(task)
+    n_classes = task.n_classes
+    check_xy(task.train_x, task.train_y, n_classes, "few-shot train")
+    check_xy(task.test_x, task.test_y, n_classes, "few-shot test")
+    if task.train_x.ndim != 3 or task.test_x.ndim != 3:
+        raise ValueError(f"touch inputs must be [N, T, D], got {task.train_x.shape} and {task.test_x.shape}")
 
     def build(x: torch.Tensor) -> nn.Module:
         encoder = make_encoder()
@@ -418,7 +402,6 @@ def fewshot_encoder(
         norm = Standardize.fit(feats, config.standardize)
         return EncoderClassifier(encoder, norm, mlp_classifier(feats.shape[1], n_classes, config.hidden), config.pooling)
 
-    task = FrozenTask(train_inputs, train_y, test_inputs, test_y, n_classes, seed)
     return _run(build, task, steps=config.encoder_steps, batch_size=config.encoder_batch_size, config=config)
 
 
@@ -428,7 +411,7 @@ def random_encoder_features(
     *,
     seed: int,
     pooling: str = "last",
-    batch_size: int = 256,
+    batch_size: int = EXTRACT_BATCH_SIZE,
     device: str = "cpu",
 ) -> np.ndarray:
     """Features of a frozen, randomly initialised encoder (a baseline).

@@ -20,7 +20,7 @@ from torch import nn
 
 from cmtouch.evaluate.encoders import SourceEncoder, released_encoder, scratch_factory
 from cmtouch.evaluate.episode_pool import EpisodePool
-from cmtouch.evaluate.features import cached_feature_set, raw_features
+from cmtouch.evaluate.features import FeatureCache, cached_feature_set, raw_features
 from cmtouch.evaluate.method_names import RANDOM, RELEASED, SOURCE_STATS, variant_name
 from cmtouch.evaluate.tasks import FrozenFeatures, Method, TrainedEncoder
 from cmtouch.models.touch import Normalizer
@@ -117,13 +117,13 @@ def _frozen_methods(name: str, enc: SourceEncoder, pool: EpisodePool, inputs: In
                     options: MethodOptions) -> dict[str, Method]:
     """One frozen encoder's methods: every pooling under the target rule, the headline under the source rule."""
     assert pool.inputs is not None
-    headline, budget, cache, device = inputs.poolings[0], enc.touch_steps, options.cache_dir, options.device
+    headline, budget, cache = inputs.poolings[0], enc.touch_steps, FeatureCache(options.cache_dir, device=options.device)
     module = enc.frozen(inputs.target_stats)
-    feats = cached_feature_set(module, pool.inputs, cache, source=enc.label, device=device)
+    feats = cached_feature_set(module, pool.inputs, cache, source=enc.label)
     out: dict[str, Method] = {variant_name(name, p, headline): FrozenFeatures(feats[p], pretrain_touch_steps=budget)
                               for p in inputs.poolings}
     if inputs.source_variant:
-        src = cached_feature_set(enc.frozen(enc.source_stats), pool.inputs, cache, source=enc.label, device=device)
+        src = cached_feature_set(enc.frozen(enc.source_stats), pool.inputs, cache, source=enc.label)
         out[name + SOURCE_STATS] = FrozenFeatures(src[headline], pretrain_touch_steps=budget)
     if options.probes:
         out[f"{name}+linear"] = FrozenFeatures(feats[headline], "linear", pretrain_touch_steps=budget)

@@ -19,6 +19,8 @@ import warnings
 import numpy as np
 import torch
 
+from cmtouch.evaluate.fewshot import FrozenTask
+
 
 @dataclasses.dataclass(frozen=True)
 class ProbeResult:
@@ -79,26 +81,13 @@ def _torch_logreg(x: np.ndarray, y: np.ndarray, n_classes: int, c: float, max_it
     return w.detach().numpy(), b.detach().numpy()
 
 
-def linear_probe(
-    train_x: np.ndarray,
-    train_y: np.ndarray,
-    test_x: np.ndarray,
-    test_y: np.ndarray,
-    n_classes: int,
-    *,
-    c: float = 1.0,
-    max_iter: int = 500,
-    backend: str = "auto",
-) -> ProbeResult:
+def linear_probe(task: FrozenTask, *, c: float = 1.0, max_iter: int = 500, backend: str = "auto") -> ProbeResult:
     """Multinomial logistic regression on standardised frozen features.
 
     Args:
-      train_x: ``[n, F]`` training features.
-      train_y: ``[n]`` labels in ``[0, n_classes)``.
-      test_x: ``[m, F]`` test features.
-      test_y: ``[m]`` labels.
-      n_classes: number of classes (the output has one column per class even
-        if a class is absent from the training data).
+      task: ``[n, F]`` training and ``[m, F]`` test features, their labels in
+        ``[0, n_classes)`` and the class count (the output has one column per
+        class even if a class is absent from the training data).
       c: inverse L2 strength (sklearn's ``C``).
       max_iter: solver iterations.
       backend: "auto", "sklearn" or "torch".
@@ -109,8 +98,9 @@ def linear_probe(
     Raises:
       ValueError: bad shapes, or backend "sklearn" without scikit-learn.
     """
-    train_x, test_x = np.asarray(train_x, dtype=np.float64), np.asarray(test_x, dtype=np.float64)
-    train_y, test_y = np.asarray(train_y, dtype=np.int64), np.asarray(test_y, dtype=np.int64)
+    n_classes = task.n_classes
+    train_x, test_x = np.asarray(task.train_x, dtype=np.float64), np.asarray(task.test_x, dtype=np.float64)
+    train_y, test_y = np.asarray(task.train_y, dtype=np.int64), np.asarray(task.test_y, dtype=np.int64)
     _check(train_x, train_y, test_x, test_y)
     if backend not in ("auto", "sklearn", "torch"):
         raise ValueError(f"unknown backend {backend!r}; valid: auto, sklearn, torch")
@@ -152,32 +142,21 @@ def _torch_predict(xtr: np.ndarray, train_y: np.ndarray, xte: np.ndarray, n_clas
     return scores.argmax(axis=1).astype(np.int64)
 
 
-def knn(
-    train_x: np.ndarray,
-    train_y: np.ndarray,
-    test_x: np.ndarray,
-    test_y: np.ndarray,
-    n_classes: int,
-    *,
-    k: int = 5,
-    batch_size: int = 1024,
-) -> ProbeResult:
+def knn(task: FrozenTask, *, k: int = 5, batch_size: int = 1024) -> ProbeResult:
     """k-nearest-neighbour classification by cosine similarity.
 
     Args:
-      train_x: ``[n, F]`` training features.
-      train_y: ``[n]`` labels in ``[0, n_classes)``.
-      test_x: ``[m, F]`` test features.
-      test_y: ``[m]`` labels.
-      n_classes: number of classes.
+      task: ``[n, F]`` training and ``[m, F]`` test features, their labels in
+        ``[0, n_classes)`` and the class count.
       k: neighbours (capped at n).
       batch_size: test rows per similarity block.
 
     Returns:
       The ``ProbeResult`` (backend "knn").
     """
-    train_x, test_x = np.asarray(train_x, dtype=np.float64), np.asarray(test_x, dtype=np.float64)
-    train_y, test_y = np.asarray(train_y, dtype=np.int64), np.asarray(test_y, dtype=np.int64)
+    n_classes = task.n_classes
+    train_x, test_x = np.asarray(task.train_x, dtype=np.float64), np.asarray(task.test_x, dtype=np.float64)
+    train_y, test_y = np.asarray(task.train_y, dtype=np.int64), np.asarray(task.test_y, dtype=np.int64)
     _check(train_x, train_y, test_x, test_y)
     if k < 1:
         raise ValueError(f"k must be >= 1, got {k}")

@@ -71,7 +71,7 @@ from cmtouch.evaluate.encoders import (
     untrained_encoder,
 )
 from cmtouch.evaluate.experiments import ExperimentSpec, experiment_spec, subset_classes
-from cmtouch.evaluate.features import cached_feature_set
+from cmtouch.evaluate.features import FeatureCache, cached_feature_set
 from cmtouch.evaluate.fewshot import FewShotConfig
 from cmtouch.evaluate.method_names import (
     BASELINES,
@@ -343,7 +343,8 @@ def _choose_headline(pools: PoolCache, datasets: Sequence[str], objectives: Sequ
         by_pooling: dict[str, dict[str, np.ndarray]] = {p: {} for p in POOLINGS}
         for obj in objectives:
             enc = load_source_encoder(find_checkpoint(o.checkpoints, obj, ds, "all", o.pretrain_steps, 0))
-            feats = cached_feature_set(enc.frozen(stats), pool.inputs, o.cache_dir, source=enc.label, device=o.config.device)
+            feats = cached_feature_set(enc.frozen(stats), pool.inputs, FeatureCache(o.cache_dir, device=o.config.device),
+                                       source=enc.label)
             for p in POOLINGS:
                 by_pooling[p][obj] = feats[p]
         frames.append(feature_choice.validation_results(

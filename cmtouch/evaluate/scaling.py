@@ -26,7 +26,7 @@ from scipy import stats as sps
 
 from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate import stats
-from cmtouch.evaluate.fewshot import FewShotConfig
+from cmtouch.evaluate.tasks import Protocol
 from cmtouch.pretrain_scaling import ScalingRun, kept_steps
 
 #: The paper's pretraining, in touch steps: 300 000 optimizer steps of 16 sequences × 200 steps.
@@ -43,40 +43,56 @@ def method_name(run: ScalingRun, step: int) -> str:
     return f"{run.name}@{step}"
 
 
-def checkpoint_features(pool: ex.EpisodePool, runs: Sequence[ScalingRun], root: str | Path, keep_steps: Sequence[int],
-                        cache: str | Path, *, pooling: str = "mean", progress: bool = True) -> dict[str, np.ndarray]:
-    """Frozen episode features of every kept checkpoint of ``runs`` (cached by checkpoint and data)."""
+@dataclasses.dataclass(frozen=True)
+class KeptCheckpoints:
+    """The study's kept checkpoints: every run's ``kept_steps``, under one artifacts root.
+
+    Attributes:
+      runs: the pretraining runs (``cmtouch.pretrain_scaling.plan``).
+      root: the preset's artifacts root (``ScalingRun.directory`` under it).
+      keep_steps: the steps every run keeps, up to its length (``kept_steps``).
+    """
+
+    runs: Sequence[ScalingRun]
+    root: str | Path
+    keep_steps: Sequence[int]
+
+
+def checkpoint_features(pool: ex.EpisodePool, checkpoints: KeptCheckpoints, cache: str | Path, *,
+                        pooling: str = "mean", progress: bool = True) -> dict[str, np.ndarray]:
+    """Frozen episode features of every kept checkpoint (cached by checkpoint and data under ``cache``)."""
     from tqdm.auto import tqdm
 
-    from cmtouch.evaluate.features import cached_features, data_fingerprint
+    from cmtouch.evaluate.features import FeatureCache, cached_features, data_fingerprint
     from cmtouch.evaluate.run import load_frozen_encoder
     from cmtouch.train import checkpoint_path
 
     assert pool.inputs is not None
     fingerprint = data_fingerprint(pool.inputs)
-    todo = [(r, s) for r in runs for s in kept_steps(r, keep_steps)]
+    todo = [(r, s) for r in checkpoints.runs for s in kept_steps(r, checkpoints.keep_steps)]
     out: dict[str, np.ndarray] = {}
     for run, step in tqdm(todo, desc="features", disable=not progress):
-        path = checkpoint_path(run.directory(root), step)
+        path = checkpoint_path(run.directory(checkpoints.root), step)
         if not path.is_file():
             raise FileNotFoundError(f"scaling: no checkpoint {path} (run notebook 07 first)")
-        out[method_name(run, step)] = cached_features(load_frozen_encoder(path), path, pool.inputs, cache,
+        out[method_name(run, step)] = cached_features(load_frozen_encoder(path), path, pool.inputs, FeatureCache(cache),
                                                       pooling=pooling, fingerprint=fingerprint)
     return out
 
 
-def _score_chunk(pool: ex.EpisodePool, methods: dict[str, np.ndarray], kwargs: dict[str, Any]) -> pd.DataFrame:
+def _score_chunk(pool: ex.EpisodePool, methods: dict[str, np.ndarray], protocol: Protocol) -> pd.DataFrame:
     import torch
 
     torch.set_num_threads(1)
-    return ex.run_within(pool, methods, **kwargs)
+    return ex.run_within(pool, methods, shots=protocol.shots, seeds=protocol.seeds, config=protocol.config,
+                         root_seed=protocol.root_seed, progress=protocol.progress)
 
 
-def score(pool: ex.EpisodePool, features: Mapping[str, np.ndarray], *, shots: Sequence[int], seeds: int,
-          config: FewShotConfig, workers: int = 2, root_seed: int = 0,
+def score(pool: ex.EpisodePool, features: Mapping[str, np.ndarray], protocol: Protocol, *, workers: int = 2,
           report: Callable[[str], None] = print) -> pd.DataFrame:
     """Props-within results of every feature set and raw mean+max, split over ``workers`` processes.
 
+    ``protocol`` (shots, seeds, recipe, root seed) is the same for every method.
     The few-shot subsets and inits depend on (shot, seed) only, so splitting the
     methods changes no number.
     """
@@ -85,14 +101,13 @@ def score(pool: ex.EpisodePool, features: Mapping[str, np.ndarray], *, shots: Se
     assert pool.inputs is not None
     methods = {RAW: raw_features(pool.inputs), **features}
     bare = dataclasses.replace(pool, inputs=None)  # frozen features only: no touch inputs to ship
-    kwargs = dict(shots=list(shots), seeds=seeds, config=config, root_seed=root_seed)
     names = list(methods)
     chunks = [names[i::workers] for i in range(max(1, workers))]
     if workers <= 1:
-        parts = [_score_chunk(bare, methods, kwargs)]
+        parts = [_score_chunk(bare, methods, protocol)]
     else:
         with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as executor:
-            futures = [executor.submit(_score_chunk, bare, {n: methods[n] for n in c}, kwargs) for c in chunks if c]
+            futures = [executor.submit(_score_chunk, bare, {n: methods[n] for n in c}, protocol) for c in chunks if c]
             parts = []
             for i, f in enumerate(futures):
                 parts.append(f.result())

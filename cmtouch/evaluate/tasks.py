@@ -300,8 +300,8 @@ class _Scoring:
     config: FewShotConfig
 
 
-def _mlp_task(s: _Scoring, name: str, method: FrozenFeatures, cell: _Cell) -> FrozenTask:
-    """The frozen-feature MLP fit of ``method`` on ``cell``'s training rows (scored on the task's test rows)."""
+def _frozen_task(s: _Scoring, name: str, method: FrozenFeatures, cell: _Cell) -> FrozenTask:
+    """The frozen-feature fit (MLP or probe) of ``method`` on ``cell``'s training rows (scored on the task's test rows)."""
     feats, pool, rows = np.asarray(method.features), s.pool, s.rows
     if feats.shape[0] != len(pool):
         raise ValueError(f"method {name!r}: features have {feats.shape[0]} rows, pool {pool.name!r} has {len(pool)}")
@@ -320,26 +320,20 @@ def _run_one(s: _Scoring, name: str, method: FrozenFeatures | TrainedEncoder, ce
     rows, pool, config, train_rows, seed = s.rows, s.pool, s.config, cell.train_rows, cell.init_seed
     assert train_rows is not None
     test_rows, y_test, n_classes = rows.test_rows, rows.y_test, rows.classes.size
-    y_train = _dense_labels(rows.classes, rows.labels[train_rows])
     if isinstance(method, FrozenFeatures):
-        feats = np.asarray(method.features)
-        if feats.shape[0] != len(pool):
-            raise ValueError(f"method {name!r}: features have {feats.shape[0]} rows, pool {pool.name!r} has {len(pool)}")
-        xtr, xte = feats[train_rows], feats[test_rows]
+        task = _frozen_task(s, name, method, cell)
         if method.classifier == "mlp":
-            r = fewshot_frozen(xtr, y_train, xte, y_test, n_classes, config=config, seed=seed)
+            r = fewshot_frozen(task, config=config)
             return CellOutcome(r.accuracy, r.steps, r.n_train, np.asarray(r.predictions) == y_test), r.predictions
-        if method.classifier == "linear":
-            p = linear_probe(xtr, y_train, xte, y_test, n_classes)
-        else:
-            p = knn(xtr, y_train, xte, y_test, n_classes, k=method.knn_k)
+        p = linear_probe(task) if method.classifier == "linear" else knn(task, k=method.knn_k)
         return CellOutcome(p.accuracy, 0, int(train_rows.size), np.asarray(p.predictions) == y_test), p.predictions
     if pool.inputs is None:
         raise ValueError(f"method {name!r} trains an encoder but pool {pool.name!r} has no touch inputs")
     if method.pooling is not None:
         config = dataclasses.replace(config, pooling=method.pooling)
-    r = fewshot_encoder(method.make_encoder, pool.inputs[train_rows], y_train, pool.inputs[test_rows], y_test,
-                        n_classes, config=config, seed=seed)
+    y_train = _dense_labels(rows.classes, rows.labels[train_rows])
+    task = FrozenTask(pool.inputs[train_rows], y_train, pool.inputs[test_rows], y_test, n_classes, seed)
+    r = fewshot_encoder(method.make_encoder, task, config=config)
     return CellOutcome(r.accuracy, r.steps, r.n_train, np.asarray(r.predictions) == y_test), r.predictions
 
 
@@ -352,7 +346,7 @@ def _mlp_outcomes(s: _Scoring, cells: Sequence[_Cell], known: Mapping[str, CellO
 
     The MLP fits not in ``known`` run through one ``fewshot_frozen_many``.
     """
-    mlp_tasks = {(i, name): _mlp_task(s, name, m, c)
+    mlp_tasks = {(i, name): _frozen_task(s, name, m, c)
                  for i, c in enumerate(cells) if c.train_rows is not None
                  for name, m in s.methods.items() if isinstance(m, FrozenFeatures) and m.classifier == "mlp"}
     keys = {cell: frozen_fit_key(t, s.config) for cell, t in mlp_tasks.items()}
