@@ -1,4 +1,5 @@
-"""cmtouch/evaluate's shape: short typed functions, files under 600 lines, one import direction, no private imports."""
+"""cmtouch/evaluate's and cmtouch/train's shape: short typed functions of at most six parameters, files under 600 lines,
+one import direction, no private imports."""
 
 from __future__ import annotations
 
@@ -7,14 +8,7 @@ from pathlib import Path
 
 CMTOUCH = Path(__file__).resolve().parents[1] / "cmtouch"
 EVALUATE = CMTOUCH / "evaluate"
-
-# Public signatures over six parameters that notebooks, benchmarks and other tests call by keyword.
-WIDE_PUBLIC = {
-    "compute_curve.curve_results", "compute_curve.tsne_panels", "features.cached_feature_set",
-    "features.cached_features", "fewshot.fewshot_frozen", "fewshot.fewshot_encoder",
-    "informativeness.informativeness_curve", "informativeness.plot_curves", "probes.linear_probe", "probes.knn",
-    "run.run_experiment", "scaling.checkpoint_features", "scaling.score",
-}
+TRAIN = CMTOUCH / "train"
 
 
 def _functions(path: Path) -> list[ast.FunctionDef | ast.AsyncFunctionDef]:
@@ -27,16 +21,16 @@ def _params(fn: ast.FunctionDef | ast.AsyncFunctionDef) -> list[ast.arg]:
     return [p for p in every if p.arg not in ("self", "cls")]
 
 
-def test_evaluate_functions_are_short_typed_and_take_few_parameters() -> None:
+def test_evaluate_and_train_functions_are_short_typed_and_take_few_parameters() -> None:
     problems = []
-    for path in sorted(EVALUATE.glob("*.py")):
+    for path in sorted([*EVALUATE.glob("*.py"), *TRAIN.glob("*.py")]):
         assert len(path.read_text().splitlines()) <= 600, f"{path.name} is over 600 lines"
         for fn in _functions(path):
-            where = f"{path.stem}.{fn.name}"
+            where = f"{path.parent.name}/{path.stem}.{fn.name}"
             params = _params(fn)
             if fn.end_lineno is not None and fn.end_lineno - fn.lineno + 1 > 60:
                 problems.append(f"{where}: {fn.end_lineno - fn.lineno + 1} lines")
-            if len(params) > 6 and where not in WIDE_PUBLIC:
+            if len(params) > 6:
                 problems.append(f"{where}: {len(params)} parameters")
             untyped = [p.arg for p in params if p.annotation is None] + (["return"] if fn.returns is None else [])
             if untyped:

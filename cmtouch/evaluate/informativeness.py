@@ -17,6 +17,7 @@ stored episodes (a collected dataset). :func:`plot_curves` draws it (notebook
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -172,16 +173,15 @@ def _classify(task: FrozenTask, classifier: str, cfg: FewShotConfig) -> float:
     from cmtouch.evaluate.fewshot import fewshot_encoder, fewshot_frozen
     from cmtouch.models.touch import Normalizer, TouchEncoder
 
-    x_train, y_train, x_test, y_test, n_classes, seed = (task.train_x, task.train_y, task.test_x, task.test_y,
-                                                         task.n_classes, task.seed)
     if classifier == "raw":
-        return fewshot_frozen(raw_classifier_features(x_train), y_train, raw_classifier_features(x_test), y_test,
-                              n_classes, config=cfg, seed=seed).accuracy
-    norm = Normalizer.from_arrays(x_train)
+        raw = dataclasses.replace(task, train_x=raw_classifier_features(task.train_x),
+                                  test_x=raw_classifier_features(task.test_x))
+        return fewshot_frozen(raw, config=cfg).accuracy
+    norm = Normalizer.from_arrays(task.train_x)
     with torch.no_grad():
-        xtr = norm(torch.from_numpy(x_train)).numpy()
-        xte = norm(torch.from_numpy(x_test)).numpy()
-    return fewshot_encoder(TouchEncoder, xtr, y_train, xte, y_test, n_classes, config=cfg, seed=seed).accuracy
+        normalised = dataclasses.replace(task, train_x=norm(torch.from_numpy(task.train_x)).numpy(),
+                                         test_x=norm(torch.from_numpy(task.test_x)).numpy())
+    return fewshot_encoder(TouchEncoder, normalised, config=cfg).accuracy
 
 
 # ---------------------------------------------------------------------------
