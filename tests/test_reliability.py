@@ -757,7 +757,8 @@ def test_the_pipeline_and_verify_on_a_full_disk_end_in_one_line(tmp_path, comman
     r = subprocess.run([sys.executable, *args], cwd=ROOT, env=SUBPROCESS_ENV, text=True, capture_output=True,
                        preexec_fn=_limit_file_size(1), timeout=600)
     assert r.returncode == 1, r.stderr
-    line = _one_line(r.stderr)
+    # Stages that started side by side say so in a progress line ("[smoke 1/17] ...: failed; waiting for ...").
+    line = _one_line("\n".join(ln for ln in r.stderr.splitlines() if not ln.startswith("[smoke ")))
     marker = work / "runs" / ".stages" / "00_environment.running"
     what = (f"stage 00_environment: cannot write {marker}: File too large (the disk is full or a file-size limit is "
             "reached); free space or raise the limit, then rerun to resume")
