@@ -759,15 +759,17 @@ def test_the_pipeline_and_verify_on_a_full_disk_end_in_one_line(tmp_path, comman
     assert r.returncode == 1, r.stderr
     # Stages that started side by side say so in a progress line ("[smoke 1/17] ...: failed; waiting for ...").
     line = _one_line("\n".join(ln for ln in r.stderr.splitlines() if not ln.startswith("[smoke ")))
-    marker = work / "runs" / ".stages" / "00_environment.running"
-    what = (f"stage 00_environment: cannot write {marker}: File too large (the disk is full or a file-size limit is "
-            "reached); free space or raise the limit, then rerun to resume")
-    if command == "pipeline":
-        assert line == f"error: {what}"
-    else:
-        assert line == (f"verify: the rerun failed: {what}; its notebooks are in {work / 'runs'}; rerun with --work "
+    # The environment and the props collection start together (one core each): either may fail first.
+    expected = []
+    for stage in ("00_environment", "01_collection-props"):
+        marker = work / "runs" / ".stages" / f"{stage}.running"
+        what = (f"stage {stage}: cannot write {marker}: File too large (the disk is full or a file-size limit is "
+                "reached); free space or raise the limit, then rerun to resume")
+        expected.append(f"error: {what}" if command == "pipeline" else
+                        f"verify: the rerun failed: {what}; its notebooks are in {work / 'runs'}; rerun with --work "
                         f"{work} to resume")
-    assert not (work / "runs" / ".stages" / "00_environment.json").exists()
+    assert line in expected, line
+    assert not list((work / "runs" / ".stages").glob("*.json"))  # no stage is recorded as done
 
 
 def test_the_committed_notebook_record_names_no_path_of_the_writing_machine(tmp_path):
