@@ -19,3 +19,13 @@ stages:
     parameters: {objectives: [], seeds: [], steps: 1600, keep_steps: [0, 100, 200, 400, 800, 1600],
                  control_seeds: [], ycb_seeds: [100, 101], ycb_steps: 1600,
                  batch_size: 8, seq_len: 50, vision_steps: 10, ckpt_every: 400, precision: auto, workers: 2}
+  # Every kept checkpoint and raw features on YCB identity (1 / 5 / 20 shots an object, 5 few-shot seeds) and
+  # pose (1 / 2 shots a pose, 2 few-shot seeds: 60-way fits of 10 objects cost ~2.3 s each here, 5 seeds
+  # would take ~25 min), then the ceiling diagnostics (docs/scaling.md, "The YCB arm").
+  - notebook: 09_scaling_ycb.ipynb
+    needs: ["07_scaling_pretrain"]
+    parameters: {seeds: [100, 101], steps: 1600, keep_steps: [0, 100, 200, 400, 800, 1600],
+                 batch_size: 8, seq_len: 50, vision_steps: 10, shots: [1, 5, 20], fewshot_seeds: 5,
+                 pose_shots: [1, 2], pose_seeds: 2, pooling: mean, classifier_steps: 300, lr: 0.001,
+                 classifier_batch_size: 64, patience: 3, encoder_steps: 300, encoder_batch_size: 16,
+                 scratch_seeds: 3, slope_min_step: 100, workers: 2}

@@ -80,22 +80,26 @@ def checkpoint_features(pool: ex.EpisodePool, checkpoints: KeptCheckpoints, cach
     return out
 
 
-def _score_chunk(pool: ex.EpisodePool, methods: dict[str, np.ndarray], protocol: Protocol) -> pd.DataFrame:
+def _score_chunk(pool: ex.EpisodePool, methods: dict[str, np.ndarray], protocol: Protocol,
+                 experiment: str = "within") -> pd.DataFrame:
     import torch
 
     torch.set_num_threads(1)
-    return ex.run_within(pool, methods, shots=protocol.shots, seeds=protocol.seeds, config=protocol.config,
-                         root_seed=protocol.root_seed, progress=protocol.progress)
+    run = ex.run_pose if experiment == "pose" else ex.run_within
+    return run(pool, methods, shots=protocol.shots, seeds=protocol.seeds, config=protocol.config,
+               root_seed=protocol.root_seed, progress=protocol.progress)
 
 
 def score(pool: ex.EpisodePool, features: Mapping[str, np.ndarray], protocol: Protocol, *, workers: int = 2,
-          report: Callable[[str], None] = print) -> pd.DataFrame:
-    """Props-within results of every feature set and raw mean+max, split over ``workers`` processes.
+          report: Callable[[str], None] = print, experiment: str = "within") -> pd.DataFrame:
+    """Within (``experiment`` "pose": YCB pose) results of every feature set and raw mean+max, in ``workers`` processes.
 
     ``protocol`` (shots, seeds, recipe, root seed) is the same for every method.
     The few-shot subsets and inits depend on (shot, seed) only, so splitting the
     methods changes no number.
     """
+    if experiment not in ("within", "pose"):
+        raise ValueError(f"scaling.score: experiment must be 'within' or 'pose', got {experiment!r}")
     from cmtouch.evaluate.features import raw_features
 
     assert pool.inputs is not None
@@ -104,10 +108,11 @@ def score(pool: ex.EpisodePool, features: Mapping[str, np.ndarray], protocol: Pr
     names = list(methods)
     chunks = [names[i::workers] for i in range(max(1, workers))]
     if workers <= 1:
-        parts = [_score_chunk(bare, methods, protocol)]
+        parts = [_score_chunk(bare, methods, protocol, experiment)]
     else:
         with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as executor:
-            futures = [executor.submit(_score_chunk, bare, {n: methods[n] for n in c}, protocol) for c in chunks if c]
+            futures = [executor.submit(_score_chunk, bare, {n: methods[n] for n in c}, protocol, experiment)
+                       for c in chunks if c]
             parts = []
             for i, f in enumerate(futures):
                 parts.append(f.result())
@@ -321,8 +326,11 @@ def _step_axes(ax: Any, ticks: Sequence[int], first: float, batch_size: int, seq
 
 
 def plot_accuracy(results: pd.DataFrame, *, batch_size: int, seq_len: int, vision_steps: int,
-                  stem: str | os.PathLike[str]) -> list[Path]:
-    """Accuracy against pretraining steps per arm (seeds thin, mean and 95 % t band bold), raw dashed; per shot."""
+                  stem: str | os.PathLike[str], task: str = "props") -> list[Path]:
+    """Accuracy against pretraining steps per arm (seeds thin, mean and 95 % t band bold), raw dashed; per shot.
+
+    ``task`` names the task on the y axis (e.g. "props", "YCB identity", "YCB pose").
+    """
     import matplotlib.pyplot as plt
 
     from cmtouch.files import save_figure
@@ -353,7 +361,7 @@ def plot_accuracy(results: pd.DataFrame, *, batch_size: int, seq_len: int, visio
         ax.set_title(title, fontsize=8)
         ax.set_xlabel("pretraining steps (8 × 50 windows)" if batch_size == 8 and seq_len == 50 else "pretraining steps",
                       fontsize=7)
-        ax.set_ylabel(f"props {int(r['n_classes'].max())}-way accuracy (%)", fontsize=7)
+        ax.set_ylabel(f"{task} {int(r['n_classes'].max())}-way accuracy (%)", fontsize=7)
         ax.tick_params(labelsize=6)
     axes[0][0].legend(fontsize=6, loc="lower right")
     fig.tight_layout()
