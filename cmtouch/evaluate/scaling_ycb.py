@@ -50,6 +50,15 @@ def final_methods(runs: Sequence[ScalingRun]) -> list[str]:
     return [scaling.method_name(r, r.steps) for r in runs]
 
 
+def final_features(pool: ex.EpisodePool, features: Mapping[str, np.ndarray], runs: Sequence[ScalingRun]
+                   ) -> dict[str, np.ndarray]:
+    """Raw mean+max features and each run's last checkpoint's features (the ceiling diagnostics' methods)."""
+    from cmtouch.evaluate.features import raw_features
+
+    assert pool.inputs is not None
+    return {scaling.RAW: raw_features(pool.inputs), **{m: features[m] for m in final_methods(runs)}}
+
+
 def score_tasks(pool: ex.EpisodePool, features: Mapping[str, np.ndarray], protocols: Mapping[str, Protocol],
                 workers: int = 2) -> pd.DataFrame:
     """Identity and pose results (``task`` column) of every feature set and raw, ``scaling.score`` per task.
