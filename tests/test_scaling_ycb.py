@@ -87,7 +87,7 @@ def test_task_cells_average_pose_over_objects() -> None:
     assert cells.loc["gen/ycb-seed100@0", "pretrain_step"] == 0 and cells.loc["raw", "arm"] == "raw"
 
 
-@pytest.mark.slow  # two papermill runs of tiny runs
+@pytest.mark.slow  # two papermill runs of tiny runs: ~2 min on 2 cores
 def test_notebooks_07_and_09_run_the_ycb_arm_end_to_end_on_tiny_data(tmp_path: Path) -> None:
     import json
 
