@@ -215,15 +215,14 @@ def pose_split(pool: ex.EpisodePool, methods: Mapping[str, Method], protocol: Pr
     """Identity of ``methods`` per (method, shot, seed), split over pose-matched and cross-pose test episodes.
 
     The cells are the identity task's own (``tasks.run_task`` with an episode sink); their training rows
-    are the subsets those cells drew, taken from the task's own cell construction, not re-derived.
+    are the subsets those cells drew (``tasks.training_subsets``), not re-derived.
     """
     assert pool.orientation_id is not None
     (task,) = ex.EXPERIMENT_SPECS["within"].tasks(pool.name, "all", pool)
     records: list[dict] = []
     task_lib.run_task(task, pool, methods, protocol, Sinks(episodes=records))
     seeds = list(range(protocol.seeds)) if isinstance(protocol.seeds, int) else list(protocol.seeds)
-    cells = task_lib._cells(task, task_lib._task_rows(pool, task), seeds, sorted(protocol.shots), protocol.root_seed)
-    train = {(c.row["shot"], c.row["seed"]): c.train_rows for c in cells if c.train_rows is not None}
+    train = task_lib.training_subsets(task, pool, seeds, sorted(protocol.shots), protocol.root_seed)
     rows = []
     for r in records:
         split = pose_matched(r["rows"], r["correct"], train[(r["shot"], r["seed"])], pool.object_id,

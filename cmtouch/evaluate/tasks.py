@@ -290,6 +290,13 @@ def _cells(task: Task, rows: _TaskRows, seeds: Sequence[int], shots: Sequence[in
     return cells
 
 
+def training_subsets(task: Task, pool: EpisodePool, seeds: Sequence[int], shots: Sequence[int],
+                     root_seed: int) -> dict[tuple[int, int], np.ndarray]:
+    """The training rows of each feasible (shot, seed) cell of ``task``: the subsets :func:`run_task` fits on."""
+    cells = _cells(task, _task_rows(pool, task), seeds, shots, root_seed)
+    return {(int(c.row["shot"]), int(c.row["seed"])): c.train_rows for c in cells if c.train_rows is not None}
+
+
 @dataclasses.dataclass(frozen=True)
 class _Scoring:
     """What every cell of one task is scored with: the methods, the pool, the task's rows, the recipe."""
