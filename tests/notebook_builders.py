@@ -56,3 +56,22 @@ def start_pipeline(d: Path, *args: str) -> subprocess.Popen[str]:
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     return subprocess.Popen([sys.executable, str(d / "run_pipeline.py"), str(d), *args], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def run_notebooks_in_order(runs: dict[str, dict], out_dir: Path) -> None:
+    """Runs each repository notebook with its parameters, in order, as JupyterLab would (kernel in notebooks/).
+
+    Each executed notebook must show a picture and no warning, error or long log (its record's checks).
+    """
+    import json
+
+    import papermill as pm
+
+    from cmtouch.report.notebook_record import image_outputs, output_problems
+
+    for name, params in runs.items():
+        out = out_dir / name
+        pm.execute_notebook(str(ROOT / "notebooks" / name), str(out), parameters=params, kernel_name="cmtouch",
+                            cwd=str(ROOT / "notebooks"), progress_bar=False)
+        nb = json.loads(out.read_text())
+        assert image_outputs(nb) and output_problems(nb) == [], (name, output_problems(nb))

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 from fake_collection import write_collection
+from notebook_builders import run_notebooks_in_order
 
 from cmtouch import pretrain_scaling as ps
 from cmtouch.train import PretrainConfig, list_checkpoints, load_checkpoint
@@ -174,24 +175,12 @@ def test_released_encoder_loads_in_one_line_and_matches_its_checkpoint(tmp_path:
 
 @pytest.mark.slow  # two papermill runs of tiny runs: ~1.5 min on 2 cores
 def test_notebooks_07_and_08_run_the_study_end_to_end_on_tiny_data(tmp_path: Path) -> None:
-    import json
-
-    import papermill as pm
-
-    from cmtouch import paths
-    from cmtouch.report.notebook_record import image_outputs, output_problems
-
     tiny_dataset(tmp_path / "art" / "data" / "props", "props")
     common = dict(artifacts_dir=str(tmp_path / "art"), out_dir=str(tmp_path / "fig"), steps=4, keep_steps=[0, 2, 4],
                   seeds=[100], control_seeds=[100], seq_len=8, vision_steps=3, batch_size=2)
     runs = {"07_scaling_pretrain.ipynb": dict(common, ycb_seeds=[]),
             "08_scaling.ipynb": dict(common, shots=[1, 2], fewshot_seeds=2, classifier_steps=20, slope_min_step=1)}
-    for name, params in runs.items():
-        out = tmp_path / name
-        pm.execute_notebook(str(paths.ROOT / "notebooks" / name), str(out), parameters=params, kernel_name="cmtouch",
-                            cwd=str(paths.ROOT / "notebooks"), progress_bar=False)
-        nb = json.loads(out.read_text())
-        assert image_outputs(nb) and output_problems(nb) == [], (name, output_problems(nb))
+    run_notebooks_in_order(runs, tmp_path)
     verdicts = (tmp_path / "fig" / "tables" / "scaling_verdicts.md").read_text()
     assert "gen − gen-shuffled (slope)" in verdicts and "pooled (gen + cmc)" in verdicts
     for f in ("scaling_pretrain_loss.png", "scaling_accuracy.png", "scaling_slopes.png", "pretrained/gen.pt",

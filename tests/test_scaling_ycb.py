@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from notebook_builders import run_notebooks_in_order
 
 from cmtouch.evaluate import scaling_ycb as sy
 
@@ -89,13 +90,6 @@ def test_task_cells_average_pose_over_objects() -> None:
 
 @pytest.mark.slow  # two papermill runs of tiny runs: ~2 min on 2 cores
 def test_notebooks_07_and_09_run_the_ycb_arm_end_to_end_on_tiny_data(tmp_path: Path) -> None:
-    import json
-
-    import papermill as pm
-
-    from cmtouch import paths
-    from cmtouch.report.notebook_record import image_outputs, output_problems
-
     tiny_ycb(tmp_path / "art" / "data" / "ycb")
     common = dict(artifacts_dir=str(tmp_path / "art"), out_dir=str(tmp_path / "fig"), keep_steps=[0, 2, 4],
                   seq_len=8, vision_steps=3, batch_size=2)
@@ -104,12 +98,7 @@ def test_notebooks_07_and_09_run_the_ycb_arm_end_to_end_on_tiny_data(tmp_path: P
             "09_scaling_ycb.ipynb": dict(common, seeds=[100, 101], steps=4, shots=[1, 2], fewshot_seeds=2,
                                          pose_shots=[1, 2], pose_seeds=2, classifier_steps=10, encoder_steps=4,
                                          encoder_batch_size=4, scratch_seeds=2, slope_min_step=1)}
-    for name, params in runs.items():
-        out = tmp_path / name
-        pm.execute_notebook(str(paths.ROOT / "notebooks" / name), str(out), parameters=params, kernel_name="cmtouch",
-                            cwd=str(paths.ROOT / "notebooks"), progress_bar=False)
-        nb = json.loads(out.read_text())
-        assert image_outputs(nb) and output_problems(nb) == [], (name, output_problems(nb))
+    run_notebooks_in_order(runs, tmp_path)
     assert not (tmp_path / "art" / "data" / "props").exists()
     tables = tmp_path / "fig" / "tables"
     verdicts = (tables / "ycb_scaling_verdicts.md").read_text()
