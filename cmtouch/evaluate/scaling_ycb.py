@@ -130,7 +130,7 @@ def write(out_dir: str | os.PathLike[str], results: pd.DataFrame, table: pd.Data
     header = ("# Scaling, the YCB arm: verdicts (docs/scaling.md, \"The YCB arm\")\n\nPer task (identity: 10-way; "
               "pose: 60-way per object, the mean over objects), slopes in points of accuracy per doubling of "
               f"pretraining (steps {min_step}–{int(table['pretrain_step'].max())}); levels at the last step; "
-              "mean [95 % t interval] (n = seeds; 2 seeds give 1 df, so \"inconclusive\" is the likely word).\n\n")
+              "mean [95 % t interval over the seeds] (n = seeds).\n\n")
     atomic_write_text(paths["verdicts"], header + scaling.markdown_table(shown) + "\n")
     return paths
 
