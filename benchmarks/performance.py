@@ -515,8 +515,9 @@ class FitMeasure:
     shots: int
     flops: int
     seconds: float
-    steps: int  # optimisation steps of the final fit
+    steps: int  # optimisation steps of the final fit (the longest of a group)
     used_validation: bool
+    group: int = 1  # fits trained together (``fewshot_frozen_many``); flops and seconds are per fit
 
     @property
     def gflops(self) -> float:
@@ -539,19 +540,49 @@ def measure_fewshot(sizes: Sizes, shots: int) -> FitMeasure:
     return FitMeasure(shots, flops, seconds, results[-1].steps, results[-1].used_validation)
 
 
+def measure_fewshot_group(sizes: Sizes, shots: int) -> FitMeasure:
+    """FLOPs and best time of ``FIT_GROUP`` fits trained together (``fewshot_frozen_many``), per fit.
+
+    The pipeline's path: the group's tasks differ by seed (subsets and init), as a cell's fits do.
+    """
+    from cmtouch.evaluate.fewshot import FIT_GROUP, FewShotConfig, FrozenTask, fewshot_frozen_many
+
+    config = FewShotConfig(steps=sizes.fewshot_steps, lr=1e-3, batch_size=64, patience=3, num_threads=1)
+    tasks = [FrozenTask(*fewshot_data(sizes, shots, seed), sizes.fewshot_classes, seed=seed)
+             for seed in range(FIT_GROUP)]
+    results: list[Any] = []
+
+    def fit() -> None:
+        results[:] = fewshot_frozen_many(tasks, config=config)
+
+    flops, _ = count_flops(fit)
+    seconds = best_seconds(fit, max(1, sizes.reps - 1)) / FIT_GROUP
+    return FitMeasure(shots, flops // FIT_GROUP, seconds, max(r.steps for r in results),
+                      any(r.used_validation for r in results), group=FIT_GROUP)
+
+
 def fewshot_row(m: FitMeasure, matmul: float, sizes: Sizes) -> Row:
     """GFLOP/s of a fit against the matmul limit; fits/s beside it."""
-    recipe = (f"one fit: {m.shots} shot{'s' if m.shots > 1 else ''} × {sizes.fewshot_classes} classes, "
+    shots = f"{m.shots} shot{'s' if m.shots > 1 else ''}"
+    what = "one fit" if m.group == 1 else f"{m.group} fits trained together (the pipeline's batched group), per fit"
+    recipe = (f"{what}: {shots} × {sizes.fewshot_classes} classes, "
               f"{sizes.fewshot_dim}-d, ≤{sizes.fewshot_steps} steps of batch 64, lr 1e-3"
               f"{' + early stop and refit' if m.used_validation else ''}: {m.flops / 1e9:.2f} GFLOP")
-    row = Row(f"few-shot frozen MLP, {m.shots} shot{'s' if m.shots > 1 else ''}", recipe, m.gflops, matmul, "GFLOP/s",
+    stage = f"few-shot frozen MLP, {shots}" + ("" if m.group == 1 else f", batched × {m.group}")
+    row = Row(stage, recipe, m.gflops, matmul, "GFLOP/s",
               f"1-thread {sizes.matmul_n}² matmul", extra=f"{1 / m.seconds:.2f} fits/s ({m.seconds:.2f} s a fit)")
     at_limit = m.flops / matmul / 1e9
+    if m.group == 1:
+        lever = ("The pipeline trains such fits in batched groups (stacked weights, torch.bmm under one Adam: "
+                 "the row below), so each op does more work")
+    else:
+        lever = ("Each op now carries the group's members, but a 256-wide MLP on a 64-episode minibatch is still "
+                 "small; larger groups measured slower once they outgrow the cache (issue 19: 0.91× at 81). Higher "
+                 "takes larger minibatches or fewer, longer fits (another recipe)")
     return dataclasses.replace(row, note=(
         f"its FLOPs would take {at_limit * 1e3:.0f} ms at the matmul's rate; the other "
         f"{(m.seconds - at_limit) * 1e3:.0f} ms are per-op costs of many small steps (64 × 256 matmuls, autograd, "
-        f"Adam over 6 tensors, Python). Higher takes fitting several classifiers in one batched matmul (torch.bmm "
-        f"under one Adam), so each op does more work") if row.ratio < TARGET else "")
+        f"Adam over 6 tensors, Python). {lever}") if row.ratio < TARGET else "")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -665,7 +696,9 @@ def measure(sizes: Sizes, runs: Path, note: str = "", progress: Callable[[str], 
     for s in steps:
         progress(f"pretraining {s.objective}: {s.gflops:.1f} GFLOP/s; its convs alone {s.conv_gflops:.1f}")
     fits = [measure_fewshot(sizes, k) for k in sizes.fewshot_shots]
-    progress("few-shot: " + ", ".join(f"{f.shots} shots {1 / f.seconds:.2f} fits/s" for f in fits))
+    fits += [measure_fewshot_group(sizes, k) for k in sizes.fewshot_shots]
+    progress("few-shot: " + ", ".join(f"{f.shots} shots{'' if f.group == 1 else f' × {f.group}'} "
+                                      f"{1 / f.seconds:.2f} fits/s" for f in fits))
     inputs = np.random.default_rng(0).normal(0, 1, (sizes.extract_episodes, sizes.extract_steps, 63)).astype(np.float32)
     extracts = [measure_extraction(sizes, b, inputs) for b in sizes.extract_batches]
     progress("extraction: " + ", ".join(f"batch {e.batch} {1 / e.seconds:.3f} passes/s" for e in extracts))

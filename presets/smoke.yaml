@@ -10,19 +10,20 @@ stages:
   - name: 01_collection-props
     notebook: 01_collection.ipynb
     parameters: {dataset: props, classes: "29,4,26,30,42,8,13,25", per_class: 3, test_per_class: 1,
-                 episode_steps: 50, workers: 1, compare_objects: "4,13", compare_episodes: 1,
+                 episode_steps: 24, workers: 1, compare_objects: "4,13", compare_episodes: 1,
                  informativeness_shots: "1,2", informativeness_steps: 5, sample_episodes: 1}
   - name: 01_collection-ycb
     notebook: 01_collection.ipynb
-    # Pose needs train and test episodes in every pose: 60 test + 60 train per object.
+    # Pose needs train and test episodes in every pose: 60 test + 60 train per object; 8 steps each
+    # (one pretraining window), since every step renders a frame.
     parameters: {dataset: ycb, classes: "banana,mug,mustard_bottle,scissors", per_class: 120,
-                 test_per_class: 60, episode_steps: 16, workers: 2, compare_objects: "4", compare_episodes: 1,
+                 test_per_class: 60, episode_steps: 8, workers: 2, compare_objects: "4", compare_episodes: 1,
                  informativeness_shots: "1", informativeness_steps: 5, sample_episodes: 1}
   - notebook: 02_pretraining.ipynb
     foreach: {objective: [l3, cmdc, tcn, cmc, cpc, cpc_h, gen]}
     needs: ["01_collection-*"]
     parameters: {steps: 3, set_steps: 2, all_seeds: [0, 1], set_seeds: [0, 1], curve_points: 3, batch_size: 2,
-                 seq_len: 16, vision_steps: 4, ckpt_every: 0, device: cpu, num_threads: 1}
+                 seq_len: 8, vision_steps: 4, ckpt_every: 0, device: cpu, num_threads: 1}
   # within first: it chooses the headline episode feature on validation episodes; the others reuse it.
   # The linear and k-NN probes run in within only: their code is the same in every experiment, and
   # 60-way logistic regressions were half of the pose stage.

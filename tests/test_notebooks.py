@@ -114,14 +114,14 @@ def test_smoke_pipeline_end_to_end_cache_and_partial_rerun(tmp_path, monkeypatch
     presets = tmp_path / "presets"
     presets.mkdir()
     line = ("    parameters: {steps: 3, set_steps: 2, all_seeds: [0, 1], set_seeds: [0, 1], curve_points: 3, batch_size: 2,\n"
-            "                 seq_len: 16, vision_steps: 4, ckpt_every: 0, device: cpu, num_threads: 1}\n")
+            "                 seq_len: 8, vision_steps: 4, ckpt_every: 0, device: cpu, num_threads: 1}\n")
     assert line in preset
     changed = preset.replace("[l3, cmdc, tcn, cmc, cpc, cpc_h, gen]", "[l3, cmdc, tcn, cmc, cpc, cpc_h]", 1).replace(
         line, line + """  - name: 02_pretraining-gen
     notebook: 02_pretraining.ipynb
     needs: ["01_collection-*"]
     parameters: {objective: gen, steps: 4, set_steps: 2, all_seeds: [0, 1], set_seeds: [0, 1], curve_points: 3,
-                 batch_size: 2, seq_len: 16, vision_steps: 4, ckpt_every: 0, device: cpu, num_threads: 1}
+                 batch_size: 2, seq_len: 8, vision_steps: 4, ckpt_every: 0, device: cpu, num_threads: 1}
 """, 1)
     (presets / "smoke.yaml").write_text(changed)
     monkeypatch.setattr(pipeline, "PRESETS", presets)

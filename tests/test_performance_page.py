@@ -10,6 +10,8 @@ from pathlib import Path
 import pytest
 from benchmark_module import load_benchmark
 
+from cmtouch.evaluate.fewshot import FIT_GROUP
+
 P = load_benchmark("performance")
 
 TINY = P.Sizes(reps=1, matmul_n=128, batch=2, seq_len=8, vision_steps=2, env_cases=("rigid prop",), env_episodes=1,
@@ -18,6 +20,7 @@ TINY = P.Sizes(reps=1, matmul_n=128, batch=2, seq_len=8, vision_steps=2, env_cas
                extract_batches=(2, 4))
 
 STAGES = ["pretraining CMC", "pretraining CM-GEN", "few-shot frozen MLP, 1 shot", "few-shot frozen MLP, 5 shots",
+          f"few-shot frozen MLP, 1 shot, batched × {FIT_GROUP}", f"few-shot frozen MLP, 5 shots, batched × {FIT_GROUP}",
           "feature extraction, batch 2", "feature extraction, batch 4", "collection physics, rigid prop",
           "collection episode with frames, rigid prop", "render, rigid prop"]
 
