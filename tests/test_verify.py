@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 import shutil
 from pathlib import Path
 
@@ -88,17 +89,21 @@ def test_a_cell_moved_beyond_its_ci_is_named(rerun: Path, capsys, tmp_path: Path
     cells = rerun / "tables" / "fewshot_main_cells.csv"
     for d in (reference, rerun):   # large test sets: the seeds' spread decides
         _set_n_test(d / "tables" / "fewshot_main_cells.csv", 10_000)
-    row = {"block": "Props", "method": "CM-CPC", "column": "2"}   # 68.75 ± 8.84 over 2 seeds: tolerance 17.7
-    old = _edit(cells, row, "mean", 68.75 + 10)                   # within: 2·sqrt(2·8.84²/2) = 17.7 > 10
+    row = {"block": "Props", "method": "CM-CPC", "column": "1"}
+    (cell,) = [r for r in _read_rows(cells)[0] if all(r[k] == v for k, v in row.items())]
+    mean, std, n = float(cell["mean"]), float(cell["std"]), int(cell["n_seeds"])
+    assert n >= 2 and std > 0, cell   # a spread over seeds, so the seeds decide the tolerance
+    tol = max(2 * math.sqrt(2 * std ** 2 / n), verify.CELL_FLOOR)   # the same spread in both runs
+    _edit(cells, row, "mean", mean + 0.9 * tol)                       # within
     assert _by_name(verify.compare_dirs(reference, rerun))["tables/fewshot_main_cells.csv"].ok
-    _edit(cells, row, "mean", float(old["mean"]) + 25)            # beyond
+    _edit(cells, row, "mean", mean + 1.5 * tol)                       # beyond
     r = _by_name(verify.compare_dirs(reference, rerun))["tables/fewshot_main_cells.csv"]
     assert not r.ok and len(r.mismatches) == 1
-    assert "Props / CM-CPC / column 2" in r.mismatches[0] and "93.75" in r.mismatches[0]
+    assert "Props / CM-CPC / column 1" in r.mismatches[0] and f"{mean + 1.5 * tol:.4g}" in r.mismatches[0]
     assert verify.main(["--preset", "smoke", "--reference", str(reference), "--compare-only", str(rerun),
                         "--reference-artifacts", str(rerun)]) == 1
     out = capsys.readouterr().out
-    assert "MISMATCH      tables/fewshot_main_cells.csv" in out and "Props / CM-CPC / column 2" in out
+    assert "MISMATCH      tables/fewshot_main_cells.csv" in out and "Props / CM-CPC / column 1" in out
     assert "mismatched: tables/fewshot_main_cells.csv" in out
 
 
@@ -165,10 +170,13 @@ def test_a_flipped_verdict_is_a_mismatch(rerun: Path, capsys) -> None:
 
 def test_contact_stats_tolerances(rerun: Path) -> None:
     stats = rerun / "collect_contact_stats_props.csv"
-    _edit(stats, {"policy": "scripted"}, "frac_ge1", 0.58 + verify.CONTACT_ABS_TOL * 0.9)
-    _edit(stats, {"policy": "scripted"}, "mean_fingertips", 1.58 + verify.FINGERTIPS_ABS_TOL * 0.9)
+    committed = {r["policy"]: r for r in _read_rows(stats)[0]}
+    scripted, mpo = committed["scripted"], committed["mpo"]
+    _edit(stats, {"policy": "scripted"}, "frac_ge1", float(scripted["frac_ge1"]) + verify.CONTACT_ABS_TOL * 0.9)
+    _edit(stats, {"policy": "scripted"}, "mean_fingertips",
+          float(scripted["mean_fingertips"]) + verify.FINGERTIPS_ABS_TOL * 0.9)
     assert _by_name(verify.compare_dirs(SMOKE, rerun))["collect_contact_stats_props.csv"].ok
-    _edit(stats, {"policy": "mpo"}, "coverage", 0.02875 + 0.06)
+    _edit(stats, {"policy": "mpo"}, "coverage", float(mpo["coverage"]) + verify.CONTACT_ABS_TOL * 1.2)
     _edit(stats, {"policy": "random"}, "episodes", 3)
     r = _by_name(verify.compare_dirs(SMOKE, rerun))["collect_contact_stats_props.csv"]
     assert sorted(m.split(":")[0] for m in r.mismatches) == ["mpo.coverage", "random.episodes"]
