@@ -524,41 +524,26 @@ class FitMeasure:
         return self.flops / self.seconds / 1e9
 
 
-def measure_fewshot(sizes: Sizes, shots: int) -> FitMeasure:
-    """FLOPs and best time of one ``fewshot_frozen`` fit at the small preset's recipe."""
-    from cmtouch.evaluate.fewshot import FewShotConfig, FrozenTask, fewshot_frozen
+def measure_fewshot(sizes: Sizes, shots: int, group: int = 1) -> FitMeasure:
+    """FLOPs and best time per fit of ``group`` fits at the small preset's recipe, trained together.
 
-    config = FewShotConfig(steps=sizes.fewshot_steps, lr=1e-3, batch_size=64, patience=3, num_threads=1)
-    task = FrozenTask(*fewshot_data(sizes, shots), sizes.fewshot_classes, seed=0)
-    results: list[Any] = []
-
-    def fit() -> None:
-        results.append(fewshot_frozen(task, config=config))
-
-    flops, _ = count_flops(fit)
-    seconds = best_seconds(fit, max(1, sizes.reps - 1))  # the counted fit was the warm-up
-    return FitMeasure(shots, flops, seconds, results[-1].steps, results[-1].used_validation)
-
-
-def measure_fewshot_group(sizes: Sizes, shots: int) -> FitMeasure:
-    """FLOPs and best time of ``FIT_GROUP`` fits trained together (``fewshot_frozen_many``), per fit.
-
-    The pipeline's path: the group's tasks differ by seed (subsets and init), as a cell's fits do.
+    ``group`` 1 is one ``fewshot_frozen`` fit; more is the pipeline's batched path
+    (``fewshot_frozen_many``), its tasks differing by seed (subsets and init) as a cell's fits do.
     """
-    from cmtouch.evaluate.fewshot import FIT_GROUP, FewShotConfig, FrozenTask, fewshot_frozen_many
+    from cmtouch.evaluate.fewshot import FewShotConfig, FrozenTask, fewshot_frozen_many
 
-    config = FewShotConfig(steps=sizes.fewshot_steps, lr=1e-3, batch_size=64, patience=3, num_threads=1)
-    tasks = [FrozenTask(*fewshot_data(sizes, shots, seed), sizes.fewshot_classes, seed=seed)
-             for seed in range(FIT_GROUP)]
+    config = FewShotConfig(steps=sizes.fewshot_steps, lr=1e-3, batch_size=64, patience=3, num_threads=1,
+                           fit_group=group)
+    tasks = [FrozenTask(*fewshot_data(sizes, shots, seed), sizes.fewshot_classes, seed=seed) for seed in range(group)]
     results: list[Any] = []
 
     def fit() -> None:
         results[:] = fewshot_frozen_many(tasks, config=config)
 
     flops, _ = count_flops(fit)
-    seconds = best_seconds(fit, max(1, sizes.reps - 1)) / FIT_GROUP
-    return FitMeasure(shots, flops // FIT_GROUP, seconds, max(r.steps for r in results),
-                      any(r.used_validation for r in results), group=FIT_GROUP)
+    seconds = best_seconds(fit, max(1, sizes.reps - 1)) / group  # the counted fit was the warm-up
+    return FitMeasure(shots, flops // group, seconds, max(r.steps for r in results),
+                      any(r.used_validation for r in results), group=group)
 
 
 def fewshot_row(m: FitMeasure, matmul: float, sizes: Sizes) -> Row:
@@ -695,8 +680,9 @@ def measure(sizes: Sizes, runs: Path, note: str = "", progress: Callable[[str], 
     steps = [measure_pretrain_step(o, sizes, prec) for o in sizes.objectives]
     for s in steps:
         progress(f"pretraining {s.objective}: {s.gflops:.1f} GFLOP/s; its convs alone {s.conv_gflops:.1f}")
-    fits = [measure_fewshot(sizes, k) for k in sizes.fewshot_shots]
-    fits += [measure_fewshot_group(sizes, k) for k in sizes.fewshot_shots]
+    from cmtouch.evaluate.fewshot import FIT_GROUP
+
+    fits = [measure_fewshot(sizes, k, group) for group in (1, FIT_GROUP) for k in sizes.fewshot_shots]
     progress("few-shot: " + ", ".join(f"{f.shots} shots{'' if f.group == 1 else f' × {f.group}'} "
                                       f"{1 / f.seconds:.2f} fits/s" for f in fits))
     inputs = np.random.default_rng(0).normal(0, 1, (sizes.extract_episodes, sizes.extract_steps, 63)).astype(np.float32)

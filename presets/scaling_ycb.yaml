@@ -13,7 +13,8 @@ stages:
                  compare_objects: "0,4,8", compare_episodes: 1, informativeness_shots: "1,5,10",
                  informativeness_steps: 300}
   # The props arm's recipe (presets/scaling.yaml) on YCB-all, 4 fresh seeds (100-101 first, 102-103 added
-  # 2026-12-18, docs/scaling.md), two one-thread processes side by side: 1600 steps of 8 x 50, K = 10, checkpoints at 0, 100, ..., 1600; no props run.
+  # 2026-12-18, docs/scaling.md), two one-thread processes side by side: 1600 steps of 8 x 50, K = 10,
+  # checkpoints at 0, 100, ..., 1600; no props run.
   - notebook: 07_scaling_pretrain.ipynb
     needs: ["01_collection-ycb"]
     parameters: {objectives: [], seeds: [], steps: 1600, keep_steps: [0, 100, 200, 400, 800, 1600],

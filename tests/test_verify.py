@@ -41,17 +41,21 @@ def _write_rows(path: Path, rows: list[dict[str, str]], fields: list[str]) -> No
         w.writerows(rows)
 
 
+def _row(path: Path, where: dict[str, str], rows: list[dict[str, str]] | None = None) -> dict[str, str]:
+    """The first row of ``path`` (or of ``rows`` read from it) matching ``where``."""
+    for row in rows if rows is not None else _read_rows(path)[0]:
+        if all(row[k] == v for k, v in where.items()):
+            return row
+    raise AssertionError(f"no row {where} in {path}")
+
+
 def _edit(path: Path, where: dict[str, str], column: str, value) -> dict[str, str]:
     """Sets ``column`` of the first row matching ``where``; returns the row as it was."""
     rows, fields = _read_rows(path)
     assert fields
-    for row in rows:
-        if all(row[k] == v for k, v in where.items()):
-            old = dict(row)
-            row[column] = str(value)
-            break
-    else:
-        raise AssertionError(f"no row {where} in {path}")
+    row = _row(path, where, rows)
+    old = dict(row)
+    row[column] = str(value)
     _write_rows(path, rows, fields)
     return old
 
@@ -90,7 +94,7 @@ def test_a_cell_moved_beyond_its_ci_is_named(rerun: Path, capsys, tmp_path: Path
     for d in (reference, rerun):   # large test sets: the seeds' spread decides
         _set_n_test(d / "tables" / "fewshot_main_cells.csv", 10_000)
     row = {"block": "Props", "method": "CM-CPC", "column": "1"}
-    (cell,) = [r for r in _read_rows(cells)[0] if all(r[k] == v for k, v in row.items())]
+    cell = _row(cells, row)
     mean, std, n = float(cell["mean"]), float(cell["std"]), int(cell["n_seeds"])
     assert n >= 2 and std > 0, cell   # a spread over seeds, so the seeds decide the tolerance
     tol = max(2 * math.sqrt(2 * std ** 2 / n), verify.CELL_FLOOR)   # the same spread in both runs
@@ -170,8 +174,7 @@ def test_a_flipped_verdict_is_a_mismatch(rerun: Path, capsys) -> None:
 
 def test_contact_stats_tolerances(rerun: Path) -> None:
     stats = rerun / "collect_contact_stats_props.csv"
-    committed = {r["policy"]: r for r in _read_rows(stats)[0]}
-    scripted, mpo = committed["scripted"], committed["mpo"]
+    scripted, mpo = _row(stats, {"policy": "scripted"}), _row(stats, {"policy": "mpo"})
     _edit(stats, {"policy": "scripted"}, "frac_ge1", float(scripted["frac_ge1"]) + verify.CONTACT_ABS_TOL * 0.9)
     _edit(stats, {"policy": "scripted"}, "mean_fingertips",
           float(scripted["mean_fingertips"]) + verify.FINGERTIPS_ABS_TOL * 0.9)
