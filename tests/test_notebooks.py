@@ -5,6 +5,7 @@ import json
 import re
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
 from cmtouch import pipeline
@@ -100,6 +101,8 @@ def test_smoke_pipeline_end_to_end_cache_and_partial_rerun(tmp_path, monkeypatch
     assert "nan" not in main.lower()
     findings = (tables / "findings.md").read_text()
     assert all(f"| C{i} " in findings for i in range(1, 8))
+    # The committed scaling studies' answer on budget closes the findings (04_tables' ``reads``).
+    assert "## Does the budget matter?" in findings and len(pd.read_csv(tables / "findings_budget.csv")) >= 3
     for stage in stages:
         assert (runs / f"{stage}.ipynb").is_file()
         # A readable record: every executed notebook shows its pictures, logs stay short, no warnings.

@@ -314,3 +314,23 @@ def test_the_library_digest_covers_every_module_of_the_pipeline_package():
     files = source.library_files()
     modules = {f"cmtouch/pipeline/{p.name}" for p in Path(pipeline.__file__).parent.glob("*.py")}
     assert len(modules) > 2 and modules <= set(files)
+
+
+def test_the_files_a_stage_reads_key_it_by_their_content(env, tmp_path):
+    """04_tables cites another preset's committed tables (its ``reads``): a new commit of them reruns it alone."""
+    repo, calls, dirs = env
+    table = tmp_path / "slopes.csv"
+    table.write_text("arm,slope\ngen,0.5\n")
+    (pipeline.PRESETS / "p.yaml").write_text(PRESET + f"    parameters: {{reads: ['{table}']}}\n")
+    assert pipeline.run("p", **dirs) == ALL
+    record = json.loads((dirs["runs_dir"] / ".stages" / "04_tables.json").read_text())
+    assert record["components"]["reads"] == {str(table): sha256_file(table)}
+    assert "reads" not in json.loads((dirs["runs_dir"] / ".stages" / "00_environment.json").read_text())["components"]
+    table.write_text("arm,slope\ngen,0.9\n")
+    s = statuses(dirs)
+    assert s["04_tables"] == f"would run: read files changed ({table})"
+    assert {v for k, v in s.items() if k != "04_tables"} == {"cached"}
+    calls.clear()
+    assert pipeline.run("p", **dirs) == ["04_tables"] == calls
+    table.unlink()
+    assert statuses(dirs)["04_tables"] == f"would run: read files changed ({table})"

@@ -2,7 +2,8 @@
 
 A stage's key is the sha256 of its components: the notebook's bytes, its
 parameters, the library's source (:func:`cmtouch.source.library_digest`), the
-preset's name and the keys of the stages it needs. Its record
+preset's name, the keys of the stages it needs, and the content of the
+committed files its ``reads`` parameter names (another preset's tables). Its record
 (``runs/<preset>/.stages/<name>.json``) stores the components and the
 library's per-file hashes, so a mismatch can be named: notebook, parameters
 (which), library (which files), upstream (which stages) changed.
@@ -15,6 +16,9 @@ import json
 from pathlib import Path
 from typing import Any
 
+from cmtouch.files import sha256_file
+from cmtouch.paths import resolve
+from cmtouch.pipeline.notebook import notebook_defaults
 from cmtouch.pipeline.stage import PipelineError, Stage
 from cmtouch.source import changed_files, library_digest
 
@@ -24,6 +28,23 @@ KEY_FORMAT = 2
 
 def sha(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
+
+
+#: The notebook parameter that lists committed files the notebook reads and no stage of its preset writes
+#: (repo-relative, e.g. the scaling study's tables that 04_tables cites): the key holds their content.
+READS = "reads"
+MISSING = "missing"
+
+
+def read_digests(stage: Stage, notebooks: Path) -> dict[str, str]:
+    """Path → sha256 (or ``"missing"``) of the files the stage's ``reads`` parameter (or its notebook's
+    default) names; empty when it names none."""
+    value = stage.parameters[READS] if READS in stage.parameters else \
+        notebook_defaults(notebooks / stage.notebook).get(READS, [])
+    if not isinstance(value, (list, tuple)) or not all(isinstance(p, str) for p in value):
+        raise PipelineError(f"stage {stage.name}: '{READS}' must be a list of file paths, got {value!r}")
+    files = {p: resolve(p) for p in value}
+    return {p: sha256_file(f) if f.is_file() else MISSING for p, f in files.items()}
 
 
 def stage_components(stage: Stage, preset: str, notebooks: Path, upstream: dict[str, str] | None = None,
@@ -41,7 +62,7 @@ def stage_components(stage: Stage, preset: str, notebooks: Path, upstream: dict[
         notebook = sha((notebooks / stage.notebook).read_bytes())
     except OSError as err:
         raise PipelineError(f"stage {stage.name}: cannot read {notebooks / stage.notebook} ({err})") from err
-    return {
+    components = {
         "format": KEY_FORMAT,
         "preset": preset,
         "notebook": notebook,
@@ -49,6 +70,8 @@ def stage_components(stage: Stage, preset: str, notebooks: Path, upstream: dict[
         "library": library if library is not None else library_digest(),
         "upstream": {name: (upstream or {})[name] for name in sorted(stage.needs)},
     }
+    reads = read_digests(stage, notebooks)
+    return {**components, READS: reads} if reads else components  # no reads: the key of a stage without them
 
 
 def components_key(components: dict[str, Any]) -> str:
@@ -127,6 +150,10 @@ def _changed_components(record: dict, old: dict, components: dict, library: dict
                  if old_up.get(n) != components["upstream"].get(n))
     if ups:
         reasons.append(f"upstream changed ({shortlist(ups)})")
+    old_reads, reads = old.get(READS) or {}, components.get(READS) or {}
+    changed = sorted(p for p in set(old_reads) | set(reads) if old_reads.get(p) != reads.get(p))
+    if changed:
+        reasons.append(f"read files changed ({shortlist(changed)})")
     if old.get("preset") != components["preset"]:
         reasons.append("preset name changed")
     return reasons

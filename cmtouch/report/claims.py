@@ -470,18 +470,28 @@ def findings_markdown(summary: pd.DataFrame, details: pd.DataFrame) -> str:
 
 
 def write_findings(results: pd.DataFrame, out_dir: str | os.PathLike[str], *,
-                   episodes: EpisodeOutcomes | None = None) -> dict[str, Path]:
-    """Writes ``findings.csv`` (per claim), ``findings_details.csv`` and ``findings.md``.
+                   episodes: EpisodeOutcomes | None = None, reads: Sequence[str | os.PathLike[str]] = ()
+                   ) -> dict[str, Path]:
+    """Writes ``findings.csv`` (per claim), ``findings_details.csv``, ``findings_budget.csv`` and ``findings.md``.
+
+    Args:
+      reads: the scaling studies' committed files (``budget.evidence``): the findings end with what they
+        say about the budget.
 
     Returns:
       kind → path.
     """
+    from cmtouch.report import budget  # it reads this module's budget_text
+
     summary, details = findings(results, episodes=episodes)
+    scaling_rows = budget.evidence(reads)
     out = Path(out_dir)
     return {
         "csv": atomic_write_text(out / "findings.csv", summary.to_csv(index=False)),
         "details": atomic_write_text(out / "findings_details.csv", details.to_csv(index=False)),
-        "md": atomic_write_text(out / "findings.md", findings_markdown(summary, details)),
+        "budget": atomic_write_text(out / "findings_budget.csv", scaling_rows.to_csv(index=False)),
+        "md": atomic_write_text(out / "findings.md",
+                                findings_markdown(summary, details) + "\n" + budget.markdown(scaling_rows)),
     }
 
 
