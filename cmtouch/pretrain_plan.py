@@ -94,6 +94,8 @@ def pretrain_runs(
     A finished run returns at once; a run directory left by other parameters
     is moved aside to ``<dir>.replaced-N``, not deleted. A dataset's training
     episodes are read once for all its runs, and only when one still trains.
+    No run draws its own ``loss.png``: the caller plots every run's ``loss.csv``
+    in one figure (notebooks 02 and 07).
 
     Args:
       recipe: a ``cmtouch.train.PretrainConfig`` with the objective and the
@@ -124,7 +126,7 @@ def pretrain_runs(
         n_steps = run_steps(dataset, object_set, recipe.steps, dataset_steps, set_steps)
         configs[run] = dataclasses.replace(
             recipe, out_dir=str(run_dir(root / "pretrain", recipe.objective, dataset, object_set, seed)),
-            steps=n_steps, seed=seed, keep_steps=kept_steps(object_set, n_steps, curve_points),
+            steps=n_steps, seed=seed, keep_steps=kept_steps(object_set, n_steps, curve_points), plot_loss=False,
             data_dir=None if synthetic_episodes else str(root / "data" / dataset),
             classes=None if synthetic_episodes else tuple(objects.object_set(dataset, object_set)))
     if workers > 1 and not synthetic_episodes:

@@ -82,7 +82,7 @@ def run_config(run: ScalingRun, recipe: PretrainConfig, root: str | Path, keep_s
     fields = recipe.to_dict()
     fields.update(objective=run.objective, out_dir=str(run.directory(root)), steps=run.steps, seed=run.seed,
                   keep_steps=list(kept_steps(run, keep_steps)), data_dir=str(Path(root) / "data" / run.dataset),
-                  classes=None, shuffled_pairs=run.shuffled)
+                  classes=None, shuffled_pairs=run.shuffled, plot_loss=False)  # notebook 07 plots every run
     return PretrainConfig.from_dict(fields)
 
 

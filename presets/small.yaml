@@ -32,26 +32,28 @@ stages:
   # validation episodes (never test) and reports every feature variant; the others reuse the choice.
   # Scratch early-stops on a validation part of its shots (patience 3 checks of 50 steps) under a
   # step cap: 300 in within, 200 in unseen / cross, 100 in pose (1–2 shots per pose leave no
-  # validation part). Probes and fine-tuning are left to the paper preset.
+  # validation part). Probes and fine-tuning are left to the paper preset. within runs alone (every other
+  # experiment reads its feature choice), so its (dataset, pretraining seed) units run in two processes; the
+  # others run two at a time, one process each.
   - name: 03_few_shot-within
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*"]
     parameters: &fewshot {experiment: within, shots: [1, 5, 20], seeds: 3, pretrain_seeds: [0, 1], steps: 300,
                           lr: 0.001, batch_size: 64, encoder_steps: 300, encoder_batch_size: 16, patience: 3,
-                          probes: false, finetune: false, feature_variants: true, num_threads: 1}
+                          probes: false, finetune: false, feature_variants: true, num_threads: 1, workers: 2}
   - name: 03_few_shot-cross
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*", "03_few_shot-within"]
-    parameters: {<<: *fewshot, experiment: cross, encoder_steps: 200, feature_variants: false}
+    parameters: {<<: *fewshot, experiment: cross, workers: 1, encoder_steps: 200, feature_variants: false}
   - name: 03_few_shot-unseen
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*", "03_few_shot-within"]
-    parameters: {<<: *fewshot, experiment: unseen, encoder_steps: 200, feature_variants: false}
+    parameters: {<<: *fewshot, experiment: unseen, workers: 1, encoder_steps: 200, feature_variants: false}
   # Pose has two train episodes per pose, so its shots stop at 2.
   - name: 03_few_shot-pose
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*", "03_few_shot-within"]
-    parameters: {<<: *fewshot, experiment: pose, shots: [1, 2], encoder_steps: 100,
+    parameters: {<<: *fewshot, experiment: pose, workers: 1, shots: [1, 2], encoder_steps: 100,
                  feature_variants: false}
   - notebook: 04_tables.ipynb
     needs: ["03_few_shot-*"]

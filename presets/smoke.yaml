@@ -28,7 +28,8 @@ stages:
   # The linear and k-NN probes run in within only: their code is the same in every experiment, and
   # 60-way logistic regressions were half of the pose stage.
   # One torch thread everywhere: tiny tensors gain nothing from two, and two threads beside other
-  # busy processes ran 15-27x slower on 2 cores (CI shares its machine).
+  # busy processes ran 15-27x slower on 2 cores (CI shares its machine). within stays in one process: its
+  # units take seconds here, and two spawned workers' imports cost more than they save (measured).
   - name: 03_few_shot-within
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*"]

@@ -42,6 +42,7 @@ def test_pretrain_runs_writes_each_run_where_evaluation_looks(tmp_path: Path) ->
         config = load_checkpoint(ckpt)["config"]
         assert (config["steps"], config["seed"]) == ((4 if object_set == "all" else 2), seed)
         assert read_loss_csv(ckpt.parent / "loss.csv")
+        assert not (ckpt.parent / "loss.png").exists()  # the notebook draws every run's curve in one figure
     kept = [s for s, _ in list_checkpoints(got["props", "all", 1].parent)]
     assert kept == list(log_spaced_steps(4, 3))
     # Set runs keep their untrained step 0 too: the unseen experiment's paired random encoder.

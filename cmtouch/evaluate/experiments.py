@@ -145,16 +145,21 @@ def subset_classes(dataset: str, subset: str) -> tuple[int, ...] | None:
     return OBJECT_SETS[dataset][subset] if subset in ("set1", "set2") else None
 
 
+#: The class-subset notes already printed in this process (one line per pool and missing set, not per task).
+_NOTED: set[tuple[str, tuple[int, ...]]] = set()
+
+
 def _class_rows(pool: EpisodePool, classes: Iterable[int]) -> np.ndarray:
     classes = list(classes)
     rows = np.flatnonzero(np.isin(np.asarray(pool.object_id), classes))
     absent = sorted(set(classes) - set(np.unique(np.asarray(pool.object_id)[rows]).tolist()))
     if len(absent) == len(set(classes)):
         raise ValueError(f"pool {pool.name!r} has no episodes of any of the classes {sorted(set(classes))}")
-    if absent:
+    if absent and (pool.name, tuple(absent)) not in _NOTED:
         # A collection of a class subset (smoke preset, --classes): evaluate the
         # classes present; every result row records n_classes, so it shows.
         # Expected for a subset collection: a note, not a warning (n_classes in every row says it too).
+        _NOTED.add((pool.name, tuple(absent)))
         print(f"note: pool {pool.name!r} lacks classes {absent}: evaluating the "
               f"{len(set(classes)) - len(absent)} present")
     return rows

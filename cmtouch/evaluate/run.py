@@ -124,6 +124,8 @@ class RunOptions:
       scratch_variants: scratch trains under every pooling too (costly).
       source_variants: in unseen and cross, also report every frozen encoder under the source set's input statistics
         (``<method>~src``, module doc).
+      workers: processes that run the experiment's (source dataset, pretraining seed) units side by side; the
+        results are those of one process (each cell draws its own subsets and inits), assembled in its order.
     """
 
     data: Path
@@ -143,6 +145,7 @@ class RunOptions:
     feature_variants: bool = False
     scratch_variants: bool = False
     source_variants: bool = True
+    workers: int = 1
 
     @property
     def cache_dir(self) -> Path:
@@ -177,7 +180,6 @@ def run_experiment(experiment: str, methods: Sequence[str], options: RunOptions)
 
 def run_spec(spec: ExperimentSpec, methods: Sequence[str], options: RunOptions) -> tuple[pd.DataFrame, Confusions]:
     """``run_experiment`` of one experiment row: every task of it, one pool cache, the files written."""
-    import pandas as pd
 
     from cmtouch.evaluate import feature_choice
     from cmtouch.evaluate.features import POOLINGS
@@ -196,7 +198,7 @@ def run_spec(spec: ExperimentSpec, methods: Sequence[str], options: RunOptions) 
     options = dataclasses.replace(options, config=config)
     poolings = (config.pooling,) + (tuple(p for p in POOLINGS if p != config.pooling) if options.feature_variants else ())
     run = _Run(spec, names, options, pools, _MethodSource(options, objectives, poolings))
-    results = pd.concat([run.block(ds) for ds in spec.blocks(datasets)], ignore_index=True)
+    results = run.all_units(spec.blocks(datasets), objectives, poolings)
     csv = ex.write_results(results, options.out / f"{spec.name}.csv")
     ex.write_episodes(run.records, ex.episodes_path(csv))
     if run.confusions:
@@ -259,26 +261,52 @@ class _Run:
         self.records: list[dict] = []  # every result row's test outcomes, with its pretraining seed
         self.confusions: Confusions = {}
 
-    def block(self, dataset: str) -> pd.DataFrame:
-        """Every pretraining seed of source ``dataset``; raw and scratch, which never see one, once with an empty seed.
+    def units(self, datasets: Sequence[str]) -> list[_Unit]:
+        """(source dataset, pretraining seed, methods) in the loop's order: per source dataset, raw and
+        scratch (which never see a pretrained encoder: once, under the first pretraining seed), then the
+        pretrained methods under each pretraining seed. Scratch trains an encoder per cell, so it is a unit
+        of its own that a second process can run beside the frozen features."""
+        fixed = tuple(n for n in self.names if without_pretraining(n))
+        pretrained = tuple(n for n in self.names if not without_pretraining(n))
+        out = []
+        for dataset in datasets:
+            if fixed:
+                out.append(_Unit(dataset, self.options.pretrain_seeds[0], fixed))
+            if pretrained:
+                out += [_Unit(dataset, seed, pretrained) for seed in self.options.pretrain_seeds]
+        return out
+
+    def unit(self, unit: _Unit) -> _UnitOutcome:
+        """One unit's rows, its episode records and its confusions (when the spec keeps them)."""
+        episodes: list[dict] = []
+        confusions: Confusions = {}
+        df = self.one_seed(unit.dataset, unit.seed, list(unit.methods), episodes, confusions)
+        return df, episodes, confusions
+
+    def all_units(self, datasets: Sequence[str], objectives: tuple[str, ...], poolings: tuple[str, ...]
+                  ) -> pd.DataFrame:
+        """Every unit (in ``options.workers`` processes), assembled in the loop's order.
 
         Episode records are appended to ``records`` with their ``pretrain_seed`` (None for raw and scratch).
         """
         import pandas as pd
 
+        units = self.units(datasets)
+        workers = min(self.options.workers, len(units))
+        job = _Job(self.spec, self.names, self.options, objectives, poolings)
+        outcomes = _units_in_processes(job, units, workers) if workers > 1 else [self.unit(u) for u in units]
         frames = []
-        for i, seed in enumerate(self.options.pretrain_seeds):
-            use = list(self.names) if i == 0 else [n for n in self.names if not without_pretraining(n)]
-            if not use:
-                continue
-            episodes: list[dict] = []
-            df = self.one_seed(dataset, seed, use, episodes)
+        for u, (df, episodes, confusions) in zip(units, outcomes):
             fixed = df["method"].map(without_pretraining)
-            frames.append(df.assign(pretrain_seed=np.where(fixed, np.nan, float(seed))))
-            self.records += [dict(r, pretrain_seed=None if without_pretraining(r["method"]) else seed) for r in episodes]
+            frames.append(df.assign(pretrain_seed=np.where(fixed, np.nan, float(u.seed))))
+            self.records += [dict(r, pretrain_seed=None if without_pretraining(r["method"]) else u.seed)
+                             for r in episodes]
+            for key, cm in confusions.items():
+                self.confusions[key] = self.confusions.get(key, 0) + cm
         return pd.concat(frames, ignore_index=True)
 
-    def one_seed(self, dataset: str, seed: int, use: list[str], episodes: list[dict]) -> pd.DataFrame:
+    def one_seed(self, dataset: str, seed: int, use: list[str], episodes: list[dict], confusions: Confusions
+                 ) -> pd.DataFrame:
         """Every pretraining set and task of source ``dataset`` under pretraining ``seed``."""
         import pandas as pd
 
@@ -286,7 +314,7 @@ class _Run:
         target = spec.target_dataset(dataset)
         pool = pools(target)
         keep = spec.confusions and seed == self.source.first_seed
-        sinks = Sinks(confusions=self.confusions if keep else None, episodes=episodes)
+        sinks = Sinks(confusions=confusions if keep else None, episodes=episodes)
         frames = []
         for subset in spec.subsets:
             src = _SourceSet(pool, dataset, subset,
@@ -297,6 +325,59 @@ class _Run:
             frames += [run_task(task, pool, methods, self.options.protocol, sinks)
                        for task in spec.tasks(dataset, subset, pool)]
         return pd.concat(frames, ignore_index=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Unit:
+    """One source dataset under one pretraining seed: the experiment's unit of work."""
+
+    dataset: str
+    seed: int
+    methods: tuple[str, ...]
+
+
+_UnitOutcome = tuple["pd.DataFrame", list[dict], Confusions]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Job:
+    """What a worker process needs to run units of one experiment (picklable)."""
+
+    spec: ExperimentSpec
+    names: list[str]
+    options: RunOptions
+    objectives: tuple[str, ...]
+    poolings: tuple[str, ...]
+
+
+def _unit_in_process(job: _Job, unit: _Unit) -> _UnitOutcome:
+    """:meth:`_Run.unit` in a worker process: its own pools (read from disk), no progress bars, the recipe's
+    torch threads from the start (feature extraction runs before any fit sets them)."""
+    from cmtouch.models.runtime import configure_cpu
+
+    configure_cpu(job.options.config.num_threads)
+    options = dataclasses.replace(job.options, progress=False, workers=1)
+    run = _Run(job.spec, job.names, options, PoolCache(options.data), _MethodSource(options, job.objectives, job.poolings))
+    return run.unit(unit)
+
+
+def _units_in_processes(job: _Job, units: list[_Unit], workers: int) -> list[_UnitOutcome]:
+    """Every unit's outcome, in ``units``' order; scratch's units (the most work), then the first
+    pretraining seed's (the feature variants), start first."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    first = job.options.pretrain_seeds[0]
+    order = sorted(range(len(units)), key=lambda i: (not any(without_pretraining(m) for m in units[i].methods),
+                                                     units[i].seed != first))
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = {i: pool.submit(_unit_in_process, job, units[i]) for i in order}
+        outcomes = []
+        for i in range(len(units)):
+            outcomes.append(futures[i].result())
+            if job.options.progress:
+                print(f"{job.spec.name}: {units[i].dataset}, pretraining seed {units[i].seed} done ({i + 1}/{len(units)})")
+    return outcomes
 
 
 def _choose_headline(pools: PoolCache, datasets: Sequence[str], objectives: Sequence[str], options: RunOptions) -> str:

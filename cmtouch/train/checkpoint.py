@@ -30,7 +30,7 @@ from cmtouch.train.model import CrossModalModel
 
 CHECKPOINT_FORMAT = "cmtouch.pretrain/1"
 # Config fields that may differ between a run and its resumption.
-RESUMABLE_CHANGES = frozenset({"steps", "ckpt_every", "device", "num_threads", "prefetch", "out_dir", "data_dir",
+RESUMABLE_CHANGES = frozenset({"steps", "ckpt_every", "device", "num_threads", "prefetch", "out_dir", "data_dir", "plot_loss",
                                "keep_checkpoints", "keep_steps", "frame_cache", "deterministic"})
 # The code a checkpoint's computation depends on (its identity's ``code`` digest).
 TRAINING_CODE = ("cmtouch/models", "cmtouch/objectives", "cmtouch/train")

@@ -42,6 +42,8 @@ class PretrainConfig:
 
     objective: str = _f("cmc", "objective: l3, cmdc, tcn, cmc, cpc, cpc_h, gen (paper spellings accepted)")
     out_dir: str = _f("artifacts/pretrain", "directory for ckpt-*.pt, loss.csv and loss.png")
+    plot_loss: bool = _f(True, "draw loss.png beside loss.csv at the end (the pipeline's notebooks plot every run's "
+                               "curve in one figure instead: a figure costs as much as a smoke run's training)")
     steps: int = _f(1000, "number of optimizer steps (paper: 300000)")
     data_dir: str | None = _f(None, "dataset directory of TFRecord shards (None: episodes passed in memory)")
     test_per_class: int = _f(0, "held-out episodes per class dropped from data_dir (cmtouch.data.splits; 0: none)")

@@ -257,8 +257,8 @@ class Run:
         prune_checkpoints(self.out, self.config)
 
     def finish(self) -> None:
-        """Plots the loss curve (rank 0); a plot never fails a finished run."""
-        if self.is_main:
+        """Plots the loss curve (rank 0, when ``config.plot_loss``); a plot never fails a finished run."""
+        if self.is_main and self.config.plot_loss:
             with contextlib.suppress(Exception):
                 plot_loss_curve(self.out / "loss.csv")
 
