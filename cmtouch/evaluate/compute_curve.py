@@ -30,11 +30,11 @@ from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate.features import FeatureCache, cached_feature_set, weights_digest
 from cmtouch.evaluate.fewshot import FewShotConfig
 from cmtouch.evaluate.run import find_checkpoint, load_pool, load_source_encoder, target_statistics, train_inputs
+from cmtouch.evaluate.scaling import PAPER_TOUCH_STEPS
 from cmtouch.evaluate.tasks import Protocol
 from cmtouch.files import atomic_write_text
 from cmtouch.models.touch import Normalizer
 from cmtouch.pretrain_plan import run_dir
-from cmtouch.report.paper_numbers import PAPER_PRETRAIN_TOUCH_STEPS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,7 +101,7 @@ def curve_results(
                        for obj, step, touch, key in points]
     bar.close()
     curve = pd.concat(frames, ignore_index=True)
-    return curve.assign(paper_compute_share=curve["pretrain_touch_steps"] / PAPER_PRETRAIN_TOUCH_STEPS)
+    return curve.assign(paper_compute_share=curve["pretrain_touch_steps"] / PAPER_TOUCH_STEPS)
 
 
 def _kept_encoders(checkpoints: Path, objectives: Sequence[str], run: tuple[str, int],

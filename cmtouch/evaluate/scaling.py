@@ -28,8 +28,9 @@ from cmtouch.evaluate import experiments as ex
 from cmtouch.evaluate import stats
 from cmtouch.evaluate.tasks import Protocol
 from cmtouch.pretrain_scaling import ScalingRun, kept_steps
-from cmtouch.report.paper_numbers import PAPER_PRETRAIN_TOUCH_STEPS
 
+#: The paper's pretraining, in touch steps: 300 000 optimizer steps of 16 sequences × 200 steps.
+PAPER_TOUCH_STEPS = 300_000 * 16 * 200
 #: Steps the slope is fitted over (step 0 is the reference, not a point of the fit).
 SLOPE_MIN_STEP = 100
 #: A slope interval inside ±FLAT_MARGIN points per doubling reads "flat".
@@ -264,7 +265,7 @@ def verdicts(per_run: pd.DataFrame, *, pooled_arms: Sequence[str] = ("gen", "cmc
 
 def compute_share(step: int, batch_size: int, seq_len: int) -> float:
     """A checkpoint's pretraining in touch steps as a share of the paper's."""
-    return step * batch_size * seq_len / PAPER_PRETRAIN_TOUCH_STEPS
+    return step * batch_size * seq_len / PAPER_TOUCH_STEPS
 
 
 def write(out_dir: str | os.PathLike[str], results: pd.DataFrame, table: pd.DataFrame, per_run: pd.DataFrame,
