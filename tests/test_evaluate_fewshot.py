@@ -282,7 +282,8 @@ def test_a_batched_group_ends_with_each_separate_fits_weights():
             assert len({j.used for j in separate}) > 1 and min(j.used for j in separate) < BATCHED.steps
         for a, b in zip(separate, grouped):
             dw = max(float((p - q).abs().max()) for p, q in zip(a.model.state_dict().values(), b.model.state_dict().values()))
-            assert dw <= 1e-6
+            # bmm and mm sum in different orders: ≤ 1e-6 on AVX-512 (Xeon), 4.1e-6 on AVX2 (AMD EPYC).
+            assert dw <= 1e-5
 
 
 def test_fewshot_frozen_many_equals_fewshot_frozen_task_by_task():
