@@ -33,8 +33,12 @@ stages:
   # Scratch early-stops on a validation part of its shots (patience 3 checks of 50 steps) under a
   # step cap: 300 in within, 200 in unseen / cross, 100 in pose (1–2 shots per pose leave no
   # validation part). Probes and fine-tuning are left to the paper preset. within runs alone (every other
-  # experiment reads its feature choice), so its (dataset, pretraining seed) units run in two processes; the
-  # others run two at a time, one process each.
+  # experiment reads its feature choice), so its (dataset, pretraining seed) units run in two processes.
+  # Then cross, also in two processes (its six units split evenly), and after it unseen beside pose,
+  # then beside the compute curve, one process each: unseen (~30 min on the AVX2 AMD) is the longest
+  # stage, and pose + the compute curve (~30 min together) fill the other core beside it. With cross
+  # paired beside unseen instead (the 2026-12-18 run) the compute curve started only when unseen ended
+  # and ran alone for ~14 min; results are the same either way (workers give byte-identical files).
   - name: 03_few_shot-within
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*"]
@@ -44,7 +48,7 @@ stages:
   - name: 03_few_shot-cross
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*", "03_few_shot-within"]
-    parameters: {<<: *fewshot, experiment: cross, workers: 1, encoder_steps: 200, feature_variants: false}
+    parameters: {<<: *fewshot, experiment: cross, workers: 2, encoder_steps: 200, feature_variants: false}
   - name: 03_few_shot-unseen
     notebook: 03_few_shot.ipynb
     needs: ["02_pretraining-*", "03_few_shot-within"]
