@@ -276,3 +276,30 @@ def test_auto_precision_is_bf16_only_where_the_cpu_has_bf16_instructions(monkeyp
     assert resolve_precision("auto", cpu) == "fp32"
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
     assert resolve_precision("auto", cpu) == "bf16" and resolve_precision("fp32", cpu) == "fp32"
+
+
+@pytest.mark.parametrize("objective", ["cmc", "gen"])
+def test_conv_chunks_auto_on_cpu_and_one_call_loss_to_float_noise(objective: str, episodes: list[dict]) -> None:
+    """``conv_chunk = -1`` sets the measured CPU split (20 frames, 40 latents), CUDA gets one call, and a chunked
+    step's loss is one call's to float noise from the same init and batch."""
+    from cmtouch.train.model import CPU_CONV_CHUNKS, CrossModalModel
+
+    cfg = tiny(Path("unused"), objective, batch_size=5, seq_len=12, vision_steps=10)  # 50 frames / latents a step
+    source = EpisodeBatches(episodes, cfg)
+    torch.manual_seed(0)
+    model = CrossModalModel(cfg, Normalizer.from_arrays(source.touch))
+    conv = model.objective.decoder if objective == "gen" else model.vision
+    part = "decoder" if objective == "gen" else "vision"
+    model.set_conv_chunks(0, torch.device("cpu"))
+    assert conv.conv_chunk == 0
+    b = source.batch(1)
+    batch = (b.touch, b.v_steps, b.frames)
+    with torch.no_grad():
+        one_call = model(*batch, torch.Generator().manual_seed(0)).item()
+    model.set_conv_chunks(-1, torch.device("cuda"))
+    assert conv.conv_chunk == 0
+    model.set_conv_chunks(-1, torch.device("cpu"))
+    assert conv.conv_chunk == CPU_CONV_CHUNKS[part] < 5 * 10  # the call is split
+    with torch.no_grad():
+        chunked = model(*batch, torch.Generator().manual_seed(0)).item()
+    assert chunked == pytest.approx(one_call, rel=1e-5, abs=1e-6)

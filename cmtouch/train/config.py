@@ -66,6 +66,9 @@ class PretrainConfig:
     image_size: int = _f(64, "camera frame side (64 in the paper; must match the data)")
     touch_keys: tuple[str, ...] = _f(TOUCH_INPUT_KEYS, "episode keys concatenated into the touch input")
     channels_last: bool = _f(True, "channels_last memory format for the convs (faster, same math)")
+    conv_chunk: int = _f(-1, "frames per conv-stack call of the vision encoder (latents for CM-GEN's decoder): "
+                             "-1 auto (on a CPU the measured best, 20 frames / 40 latents; on CUDA one call), "
+                             "0 one call, N > 0 N at a time (same math, float-noise differences)")
     precision: str = _f("fp32", "fp32, bf16 (autocast; faster on CPUs with AMX / on GPUs, not bit-identical), or auto "
                                 "(bf16 where the device runs it natively, else fp32; the choice is recorded in the checkpoint)",
                         choices=PRECISIONS)
@@ -96,6 +99,7 @@ class PretrainConfig:
             (self.test_per_class >= 0, f"test_per_class must be >= 0, got {self.test_per_class}"),
             (self.ckpt_every >= 0, f"ckpt_every must be >= 0, got {self.ckpt_every}"),
             (self.keep_checkpoints >= 0, f"keep_checkpoints must be >= 0, got {self.keep_checkpoints}"),
+            (self.conv_chunk >= -1, f"conv_chunk must be -1 (auto), 0 (one call) or a positive frame count, got {self.conv_chunk}"),
             (all(0 <= s <= self.steps for s in self.keep_steps), f"keep_steps must lie in [0, steps={self.steps}], got {self.keep_steps}"),
             (self.precision in PRECISIONS, f"precision must be fp32, bf16 or auto, got {self.precision!r}"),
             (re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is not None, f"device must be auto, cpu, cuda or cuda:N, got {self.device!r}"),
