@@ -252,7 +252,6 @@ def _pretrain_setup(objective: str, sizes: Sizes, prec: str) -> tuple[nn.Module,
     source = EpisodeBatches(synthetic_paired_episodes(max(sizes.batch, 8), sizes.seq_len, seed=0), cfg)
     torch.manual_seed(0)
     model = CrossModalModel(cfg, Normalizer.from_arrays(source.touch))
-    model.set_conv_chunks(cfg.conv_chunk, torch.device("cpu"))  # as a pretraining run sets them
     opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
     return model, opt, source.batch(0)
 

@@ -69,7 +69,6 @@ class _Runner:
         torch.manual_seed(0)
         self.device = torch.device(device)
         self.model = CrossModalModel(self.cfg, Normalizer.from_arrays(source.touch)).to(self.device)
-        self.model.set_conv_chunks(self.cfg.conv_chunk, self.device)  # as a pretraining run sets them
         self.opt = torch.optim.Adam(self.model.parameters(), lr=self.cfg.learning_rate)
         self.batches = prefetched(source, 1, total_steps, self.cfg.prefetch, pin=self.device.type == "cuda")
         self.autocast = torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=variant == "bf16")

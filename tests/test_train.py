@@ -280,26 +280,31 @@ def test_auto_precision_is_bf16_only_where_the_cpu_has_bf16_instructions(monkeyp
 
 @pytest.mark.parametrize("objective", ["cmc", "gen"])
 def test_conv_chunks_auto_on_cpu_and_one_call_loss_to_float_noise(objective: str, episodes: list[dict]) -> None:
-    """``conv_chunk = -1`` sets the measured CPU split (20 frames, 40 latents), CUDA gets one call, and a chunked
-    step's loss is one call's to float noise from the same init and batch."""
-    from cmtouch.train.model import CPU_CONV_CHUNKS, CrossModalModel
+    """``conv_chunk = -1`` (the default) splits the conv stack at the module's measured CPU size (20 frames, 40
+    latents) on a CPU and runs one call elsewhere, and a chunked step's loss is one call's to float noise from
+    the same init and batch."""
+    from cmtouch.models.vision import run_in_chunks
+    from cmtouch.train.model import CrossModalModel
 
     cfg = tiny(Path("unused"), objective, batch_size=5, seq_len=12, vision_steps=10)  # 50 frames / latents a step
+    assert cfg.conv_chunk == -1
     source = EpisodeBatches(episodes, cfg)
     torch.manual_seed(0)
-    model = CrossModalModel(cfg, Normalizer.from_arrays(source.touch))
-    conv = model.objective.decoder if objective == "gen" else model.vision
-    part = "decoder" if objective == "gen" else "vision"
-    model.set_conv_chunks(0, torch.device("cpu"))
-    assert conv.conv_chunk == 0
+    chunked_model = CrossModalModel(cfg, Normalizer.from_arrays(source.touch))
+    one_call_model = CrossModalModel(dataclasses.replace(cfg, conv_chunk=0), Normalizer.from_arrays(source.touch))
+    one_call_model.load_state_dict(chunked_model.state_dict())
+    conv = chunked_model.objective.decoder if objective == "gen" else chunked_model.vision
+    assert conv.conv_chunk == -1 and conv.CPU_CONV_CHUNK < 5 * 10  # the call is split on a CPU
+    first = conv.convs[0] if objective == "gen" else conv.blocks[0]
+    calls: list[int] = []
+    first.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
     b = source.batch(1)
     batch = (b.touch, b.v_steps, b.frames)
     with torch.no_grad():
-        one_call = model(*batch, torch.Generator().manual_seed(0)).item()
-    model.set_conv_chunks(-1, torch.device("cuda"))
-    assert conv.conv_chunk == 0
-    model.set_conv_chunks(-1, torch.device("cpu"))
-    assert conv.conv_chunk == CPU_CONV_CHUNKS[part] < 5 * 10  # the call is split
-    with torch.no_grad():
-        chunked = model(*batch, torch.Generator().manual_seed(0)).item()
+        chunked = chunked_model(*batch, torch.Generator().manual_seed(0)).item()
+        one_call = one_call_model(*batch, torch.Generator().manual_seed(0)).item()
+    assert calls == [conv.CPU_CONV_CHUNK] * (50 // conv.CPU_CONV_CHUNK) + [50 % conv.CPU_CONV_CHUNK] * (50 % conv.CPU_CONV_CHUNK > 0)
     assert chunked == pytest.approx(one_call, rel=1e-5, abs=1e-6)
+    meta = []  # off a CPU (here the meta device) -1 is one call
+    run_in_chunks(lambda t: meta.append(t.shape[0]) or t, torch.empty(50, 3, device="meta"), -1, conv.CPU_CONV_CHUNK)
+    assert meta == [50]

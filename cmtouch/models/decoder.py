@@ -32,6 +32,11 @@ class Decoder(nn.Module):
       channels_last: run the convs in channels_last memory format.
     """
 
+    #: Latents per conv-stack call on a CPU under ``conv_chunk = -1`` (``PretrainConfig.conv_chunk``'s default).
+    #: ``benchmarks/conv_split.py``, CM-GEN, 2-core AMD EPYC (AVX2, fp32, one thread, idle, 2026-12-18), 80 latents
+    #: a step: 272 ms in one call, ×1.14 at 40, ×1.07 at 20, ×1.08 at 16; ×1.12 at 40 with two runs side by side.
+    CPU_CONV_CHUNK = 40
+
     def __init__(
         self,
         latent_dim: int = 128,
@@ -47,7 +52,7 @@ class Decoder(nn.Module):
         self.seed_channels = chans[0]
         self.image_size = self.seed_size * 2 ** len(chans)
         self.channels_last = bool(channels_last)
-        self.conv_chunk = 0  # latents per conv-stack call (0: all in one call); results match one call to float noise
+        self.conv_chunk = 0  # latents per conv-stack call (0: all in one call; -1: CPU_CONV_CHUNK on a CPU); results match one call to float noise
         self.fc = nn.Linear(int(latent_dim), self.seed_channels * self.seed_size**2)
         ins = [chans[0], *chans[:-1]]
         self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, padding=1) for a, b in zip(ins, chans))
@@ -77,5 +82,5 @@ class Decoder(nn.Module):
         h = self.fc(x.reshape(-1, x.shape[-1])).reshape(-1, self.seed_channels, s, s)
         if self.channels_last:
             h = h.contiguous(memory_format=torch.channels_last)
-        img = run_in_chunks(self._upsample, h, self.conv_chunk).permute(0, 2, 3, 1)  # NHWC, like the camera frames
+        img = run_in_chunks(self._upsample, h, self.conv_chunk, self.CPU_CONV_CHUNK).permute(0, 2, 3, 1)  # NHWC, like the camera frames
         return img.reshape(*lead, self.image_size, self.image_size, 3)

@@ -30,12 +30,15 @@ PAPER_CHANNELS: tuple[int, ...] = (8, 16, 32, 64)
 IMAGE_SIZE = 64
 
 
-def run_in_chunks(module: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, chunk: int) -> torch.Tensor:
-    """``module(x)`` computed ``chunk`` samples at a time along dim 0 (0: one call).
+def run_in_chunks(module: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, chunk: int, cpu_chunk: int = 0) -> torch.Tensor:
+    """``module(x)`` computed ``chunk`` samples at a time along dim 0 (0: one call; -1: ``cpu_chunk`` when ``x``
+    is on a CPU, else one call).
 
     Why: a smaller conv call keeps its activations in cache, which can beat one
     large call on CPU; per-sample modules (no batch statistics) give the same result.
     """
+    if chunk < 0:
+        chunk = cpu_chunk if x.device.type == "cpu" else 0
     if chunk <= 0 or x.shape[0] <= chunk:
         return module(x)
     return torch.cat([module(part) for part in x.split(chunk)])
@@ -76,6 +79,12 @@ class VisionEncoder(nn.Module):
         transpose copy and is usually faster on CPU (oneDNN) and GPU.
     """
 
+    #: Frames per conv call on a CPU under ``conv_chunk = -1`` (``PretrainConfig.conv_chunk``'s default): smaller
+    #: calls keep a residual block's activations in cache. ``benchmarks/conv_split.py``, CMC, 2-core AMD EPYC (AVX2,
+    #: fp32, one thread, idle, 2026-12-18), 8 × 50 with K = 10 (80 frames): 260 ms a step in one call, ×1.09 at
+    #: 40, ×1.16 at 20, ×1.19 at 16 (losses equal to 2e-4 over 15 steps); ×1.08 at 20 with two runs side by side.
+    CPU_CONV_CHUNK = 20
+
     def __init__(
         self,
         latent_dim: int = 128,
@@ -88,7 +97,7 @@ class VisionEncoder(nn.Module):
             raise ValueError("VisionEncoder: channels must list at least one block width")
         self.image_size = int(image_size)
         self.channels_last = bool(channels_last)
-        self.conv_chunk = 0  # frames per conv call (0: all in one call); results match one call to float noise
+        self.conv_chunk = 0  # frames per conv call (0: all in one call; -1: CPU_CONV_CHUNK on a CPU); results match one call to float noise
         widths = [3, *[int(c) for c in channels]]
         self.blocks = nn.Sequential(*[ResidualBlock(a, b) for a, b in zip(widths[:-1], widths[1:])])
         side = self.image_size
@@ -118,7 +127,7 @@ class VisionEncoder(nn.Module):
         # Centre to [-0.5, 0.5]; NHWC → logical NCHW (a view with channels_last strides).
         x = (x - 0.5).permute(0, 3, 1, 2)
         x = x.contiguous(memory_format=torch.channels_last if self.channels_last else torch.contiguous_format)
-        h = run_in_chunks(self.blocks, x, self.conv_chunk)
+        h = run_in_chunks(self.blocks, x, self.conv_chunk, self.CPU_CONV_CHUNK)
         # flatten in (C, H, W) order whatever the memory format, so weights are layout-independent
         h = h.contiguous().flatten(1)
         return self.out(h).reshape(*lead, -1)

@@ -67,7 +67,7 @@ class PretrainConfig:
     touch_keys: tuple[str, ...] = _f(TOUCH_INPUT_KEYS, "episode keys concatenated into the touch input")
     channels_last: bool = _f(True, "channels_last memory format for the convs (faster, same math)")
     conv_chunk: int = _f(-1, "frames per conv-stack call of the vision encoder (latents for CM-GEN's decoder): "
-                             "-1 auto (on a CPU the measured best, 20 frames / 40 latents; on CUDA one call), "
+                             "-1 auto (on a CPU each module's measured CPU_CONV_CHUNK, 20 frames / 40 latents; elsewhere one call), "
                              "0 one call, N > 0 N at a time (same math, float-noise differences)")
     precision: str = _f("fp32", "fp32, bf16 (autocast; faster on CPUs with AMX / on GPUs, not bit-identical), or auto "
                                 "(bf16 where the device runs it natively, else fp32; the choice is recorded in the checkpoint)",

@@ -159,7 +159,6 @@ class Run:
             normalizer = Normalizer.from_arrays(source.touch)
         torch.manual_seed(config.seed)  # same init on every rank and every run
         model = CrossModalModel(config, normalizer).to(self.device)
-        model.set_conv_chunks(config.conv_chunk, self.device)
         optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
         state = TrainingState(model, optimizer, normalizer)
         if ckpt is not None:

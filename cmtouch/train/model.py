@@ -11,12 +11,6 @@ from cmtouch.objectives.base import LatentBatch, Objective
 from cmtouch.objectives.registry import get_objective
 from cmtouch.train.config import PretrainConfig
 
-#: Frames (vision encoder) and latents (CM-GEN's decoder) per conv-stack call on a CPU: smaller calls keep a
-#: block's activations in cache. ``benchmarks/conv_split.py`` on the 2-core AMD EPYC (AVX2, fp32, one thread,
-#: idle, 2026-12-18), 8 × 50 with K = 10 (80 frames): CMC 260 ms a step in one call, ×1.09 at 40, ×1.16 at 20,
-#: ×1.19 at 16; CM-GEN 272 ms, ×1.14 at 40, ×1.07 at 20, ×1.08 at 16 (losses equal to 2e-4 over 15 steps).
-CPU_CONV_CHUNKS = {"vision": 20, "decoder": 40}
-
 
 class CrossModalModel(nn.Module):
     """Normaliser + touch encoder + (vision encoder) + objective heads; ``forward`` returns the loss.
@@ -38,13 +32,9 @@ class CrossModalModel(nn.Module):
             VisionEncoder(config.latent_dim, config.vision_channels, config.image_size, config.channels_last)
             if self.objective.uses_vision else None
         )
-
-    def set_conv_chunks(self, conv_chunk: int, device: torch.device) -> None:
-        """Sets the conv-stack call size (``PretrainConfig.conv_chunk``; -1: :data:`CPU_CONV_CHUNKS` on a CPU, one call elsewhere)."""
-        for part, module in (("vision", self.vision), ("decoder", getattr(self.objective, "decoder", None))):
-            if module is not None:
-                auto = CPU_CONV_CHUNKS[part] if device.type == "cpu" else 0
-                module.conv_chunk = auto if conv_chunk < 0 else int(conv_chunk)
+        for conv in (self.vision, getattr(self.objective, "decoder", None)):
+            if conv is not None:
+                conv.conv_chunk = config.conv_chunk  # -1: each module's CPU_CONV_CHUNK on a CPU, one call elsewhere
 
     def forward(self, touch: torch.Tensor, v_steps: torch.Tensor, frames: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Loss of one batch: ``touch`` and ``frames`` on the model's device, ``v_steps`` on the host (where the
