@@ -96,6 +96,23 @@ def test_slopes_recover_the_points_per_doubling_and_the_rule_reads_them() -> Non
     assert "pooled (gen + cmc)" in v.index
 
 
+def test_the_rule_over_an_earlier_range_reads_only_its_checkpoints(tmp_path: Path) -> None:
+    """up_to(1600) equals the rule on a study that stopped at 1 600 steps, and is written beside the full one."""
+    results = synthetic_results({"gen": [1.0, 1.2, 0.9], "cmc": [0.1, -0.1, 0.0]}, noise=0.01)
+    table = scaling.run_table(results)
+    per_run, verdict_table = scaling.up_to(table, 1600)
+    stopped = scaling.slopes(scaling.run_table(results[results["pretrain_step"] <= 1600]))
+    pd.testing.assert_frame_equal(per_run, stopped)
+    assert set(per_run["last_step"]) == {1600} and set(per_run["n_steps"]) == {5}
+    full = scaling.slopes(table)
+    assert not np.allclose(full["slope"], per_run["slope"])  # the 3 200-step points are left out
+    paths = scaling.write(tmp_path, results, table, full, scaling.verdicts(full), earlier={1600: (per_run, verdict_table)})
+    assert "steps 100–1600); levels at step 1600" in paths["verdicts_to1600"].read_text()
+    assert "steps 100–3200); levels at step 3200" in paths["verdicts"].read_text()
+    with pytest.raises(ValueError, match="no checkpoint at step 1000"):
+        scaling.up_to(table, 1000)
+
+
 def test_the_slope_rule_on_null_data_errs_at_its_nominal_rate() -> None:
     """No growth, noisy cells: the rule says "grows" or "shrinks" in ~5 % of studies of 3 seeds."""
     rng = np.random.default_rng(0)

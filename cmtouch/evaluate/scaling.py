@@ -268,9 +268,36 @@ def compute_share(step: int, batch_size: int, seq_len: int) -> float:
     return step * batch_size * seq_len / PAPER_TOUCH_STEPS
 
 
+def up_to(table: pd.DataFrame, max_step: int, min_step: int = SLOPE_MIN_STEP) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The rule read over the checkpoints ≤ ``max_step`` only: (per-run slopes and levels, verdicts).
+
+    An earlier range reported beside the full one (docs/scaling.md: the props arm's
+    100–1 600 reading next to its 100–3 200 one); levels are then those at ``max_step``.
+    """
+    part = table[table["pretrain_step"] <= max_step]
+    if part.empty or int(part["pretrain_step"].max()) != max_step:
+        raise ValueError(f"up_to: no checkpoint at step {max_step} (steps: {sorted(set(table['pretrain_step']))})")
+    per_run = slopes(part, min_step)
+    return per_run, verdicts(per_run)
+
+
+def verdict_markdown(verdict_table: pd.DataFrame, min_step: int, max_step: int) -> str:
+    """The verdict table as Markdown, with the range it was read over."""
+    shown = verdict_table.drop(columns=["slope_mean", "slope_low", "slope_high"]).fillna("")
+    header = ("# Scaling: verdicts (docs/scaling.md)\n\nSlopes in points of accuracy per doubling of pretraining "
+              f"(steps {min_step}–{max_step}); levels at step {max_step}; "
+              "mean [95 % t interval] (n = seeds).\n\n")
+    return header + markdown_table(shown) + "\n"
+
+
 def write(out_dir: str | os.PathLike[str], results: pd.DataFrame, table: pd.DataFrame, per_run: pd.DataFrame,
-          verdict_table: pd.DataFrame, min_step: int = SLOPE_MIN_STEP) -> dict[str, Path]:
-    """Writes the study's tables under ``out_dir/tables/`` (CSV and a Markdown verdict table)."""
+          verdict_table: pd.DataFrame, min_step: int = SLOPE_MIN_STEP,
+          earlier: Mapping[int, tuple[pd.DataFrame, pd.DataFrame]] | None = None) -> dict[str, Path]:
+    """Writes the study's tables under ``out_dir/tables/`` (CSV and a Markdown verdict table).
+
+    ``earlier`` maps a max step to its :func:`up_to` reading, written as
+    ``scaling_{slopes,verdicts}_to<step>.{csv,md}`` (paths keyed ``verdicts_to<step>``).
+    """
     from cmtouch.files import atomic_write_text
 
     tables = Path(out_dir) / "tables"
@@ -280,11 +307,12 @@ def write(out_dir: str | os.PathLike[str], results: pd.DataFrame, table: pd.Data
     atomic_write_text(paths["results"], results.to_csv(index=False, float_format="%.6g"))
     atomic_write_text(paths["runs"], table.to_csv(index=False, float_format="%.4f"))
     atomic_write_text(paths["slopes"], per_run.to_csv(index=False, float_format="%.4f"))
-    shown = verdict_table.drop(columns=["slope_mean", "slope_low", "slope_high"]).fillna("")
-    header = ("# Scaling: verdicts (docs/scaling.md)\n\nSlopes in points of accuracy per doubling of pretraining "
-              f"(steps {min_step}–{int(table['pretrain_step'].max())}); levels at the last step; "
-              "mean [95 % t interval] (n = seeds).\n\n")
-    atomic_write_text(paths["verdicts"], header + markdown_table(shown) + "\n")
+    atomic_write_text(paths["verdicts"], verdict_markdown(verdict_table, min_step, int(table["pretrain_step"].max())))
+    for max_step, (part_runs, part_verdicts) in (earlier or {}).items():
+        paths[f"slopes_to{max_step}"] = tables / f"scaling_slopes_to{max_step}.csv"
+        paths[f"verdicts_to{max_step}"] = tables / f"scaling_verdicts_to{max_step}.md"
+        atomic_write_text(paths[f"slopes_to{max_step}"], part_runs.to_csv(index=False, float_format="%.4f"))
+        atomic_write_text(paths[f"verdicts_to{max_step}"], verdict_markdown(part_verdicts, min_step, max_step))
     return paths
 
 
