@@ -23,6 +23,17 @@ PRESET = """stages:
     needs: ["02_pretraining-*"]
 """
 ALL = ["00_environment", "02_pretraining-l3", "02_pretraining-cmc", "04_tables"]
+#: A library that the real notebooks' imports reach in part: 00 imports cmtouch.sim.env, 02 imports
+#: cmtouch.objectives.registry (which imports cmc), 04 imports cmtouch.report.claims; nothing imports unused.
+FAKE_LIBRARY = {
+    "cmtouch/objectives/cmc.py": "def loss(): return 1\n",
+    "cmtouch/objectives/registry.py": "def names():\n    from cmtouch.objectives import cmc\n    return [cmc]\n",
+    "cmtouch/sim/env.py": "X = 1\n",
+    "cmtouch/report/claims.py": "def draw(): return 'a plot'\n",
+    "cmtouch/unused.py": "Y = 2\n",
+    "cmtouch/pipeline/runner.py": "Z = 3\n",
+    "requirements.lock": "torch==2.13.0\n",
+}
 
 
 @pytest.fixture
@@ -31,11 +42,9 @@ def env(tmp_path, monkeypatch):
     import papermill as pm
 
     repo = tmp_path / "repo"
-    (repo / "cmtouch" / "objectives").mkdir(parents=True)
-    (repo / "cmtouch" / "objectives" / "cmc.py").write_text("def loss(): return 1\n")
-    (repo / "cmtouch" / "sim").mkdir()
-    (repo / "cmtouch" / "sim" / "env.py").write_text("X = 1\n")
-    (repo / "requirements.lock").write_text("torch==2.13.0\n")
+    for path, text in FAKE_LIBRARY.items():
+        (repo / path).parent.mkdir(parents=True, exist_ok=True)
+        (repo / path).write_text(text)
     monkeypatch.setattr(source, "REPO_ROOT", repo)
     notebooks = repo / "notebooks"
     notebooks.mkdir()
@@ -77,31 +86,126 @@ def test_nothing_changed_is_cached(env):
     assert set(statuses(dirs).values()) == {"cached"}
     record = json.loads((dirs["runs_dir"] / ".stages" / "02_pretraining-cmc.json").read_text())
     assert set(record["components"]) >= {"notebook", "parameters", "library", "upstream"}
-    assert "cmtouch/objectives/cmc.py" in record["library_files"]
+    assert "cmtouch/objectives/cmc.py" in record["library_files"]  # through registry's function-level import
+    first = json.loads((dirs["runs_dir"] / ".stages" / "00_environment.json").read_text())
+    assert "cmtouch/objectives/cmc.py" not in first["library_files"] and "requirements.lock" in first["library_files"]
 
 
-@pytest.mark.parametrize("path", ["cmtouch/objectives/cmc.py", "cmtouch/sim/env.py", "requirements.lock"])
-def test_a_library_edit_reruns_every_stage_naming_the_file(env, path):
+CHANGED = "would run: library changed ({})"
+UPSTREAM_00 = "would run: upstream changed (00_environment)"
+UPSTREAM_02 = "would run: upstream changed (02_pretraining-cmc, 02_pretraining-l3)"
+
+
+@pytest.mark.parametrize("path, expected", [
+    # a module only pretraining imports: pretraining and what needs it
+    ("cmtouch/objectives/cmc.py", {"00_environment": "cached", "02_pretraining-l3": CHANGED,
+                                   "02_pretraining-cmc": CHANGED, "04_tables": UPSTREAM_02}),
+    # a module the first stage imports: it, and everything downstream of it
+    ("cmtouch/sim/env.py", {"00_environment": CHANGED, "02_pretraining-l3": UPSTREAM_00,
+                            "02_pretraining-cmc": UPSTREAM_00, "04_tables": UPSTREAM_02}),
+    # a plotting module: only the stage that draws
+    ("cmtouch/report/claims.py", {"00_environment": "cached", "02_pretraining-l3": "cached",
+                                  "02_pretraining-cmc": "cached", "04_tables": CHANGED}),
+    # the environment and the pipeline: every stage
+    ("requirements.lock", dict.fromkeys(ALL, CHANGED)),
+    ("cmtouch/pipeline/runner.py", dict.fromkeys(ALL, CHANGED)),
+    # a module nothing imports: no stage
+    ("cmtouch/unused.py", dict.fromkeys(ALL, "cached")),
+])
+def test_a_library_edit_reruns_the_stages_that_import_it_naming_the_file(env, path, expected):
     repo, calls, dirs = env
     pipeline.run("p", **dirs)
     (repo / path).write_text((repo / path).read_text() + "# edited: loss = 0\n")
     s = statuses(dirs)
-    assert s["00_environment"] == f"would run: library changed ({path})"
-    assert all(v.startswith(f"would run: library changed ({path})") for v in s.values())
-    assert s["04_tables"].endswith("upstream changed (02_pretraining-cmc, 02_pretraining-l3)")
-    assert pipeline.run("p", **dirs) == ALL
+    for name, want in expected.items():
+        assert s[name].startswith(want.format(path)), (name, s[name])
+    calls.clear()
+    assert pipeline.run("p", **dirs) == [n for n in ALL if expected[n] != "cached"] == calls
     assert pipeline.run("p", **dirs) == []
 
 
-def test_a_new_library_file_counts_and_caches_do_not(env):
+def test_a_new_import_counts_a_new_asset_counts_and_caches_do_not(env):
     repo, calls, dirs = env
     pipeline.run("p", **dirs)
     (repo / "cmtouch" / "__pycache__").mkdir()
     (repo / "cmtouch" / "__pycache__" / "x.cpython-311.pyc").write_bytes(b"\0")
     (repo / "cmtouch" / "objectives" / ".cmc.py.swp").write_bytes(b"\0")
+    (repo / "cmtouch" / "objectives" / "new.py").write_text("")  # imported by nothing yet
     assert set(statuses(dirs).values()) == {"cached"}
-    (repo / "cmtouch" / "objectives" / "new.py").write_text("")
-    assert statuses(dirs)["00_environment"] == "would run: library changed (cmtouch/objectives/new.py)"
+    registry = repo / "cmtouch" / "objectives" / "registry.py"
+    registry.write_text(registry.read_text() + "KNOWN = 'cmtouch.objectives.new:Loss'\n")  # a module named in a string
+    s = statuses(dirs)
+    assert s["02_pretraining-cmc"] == ("would run: library changed (cmtouch/objectives/new.py, "
+                                       "cmtouch/objectives/registry.py)")
+    assert s["00_environment"] == "cached"
+    (repo / "cmtouch" / "sim" / "hand.xml").write_text("<mujoco/>")  # not a module: every stage's
+    assert statuses(dirs)["00_environment"] == "would run: library changed (cmtouch/sim/hand.xml)"
+
+
+def test_the_import_closure_follows_every_kind_of_import(tmp_path):
+    files = {
+        "cmtouch/__init__.py": "",
+        "cmtouch/a/__init__.py": "from . import b\n",                    # relative, a package's init
+        "cmtouch/a/b.py": "def f():\n    import cmtouch.c\n",           # function-level
+        "cmtouch/c.py": "from cmtouch.d import thing\n",                # an attribute: its module
+        "cmtouch/d.py": "REG = {'x': 'cmtouch.e.f:G'}\nthing = 1\n",    # a module named in a string
+        "cmtouch/e/__init__.py": "",
+        "cmtouch/e/f.py": "import os\n",
+        "cmtouch/g.py": "import cmtouch.a\n",                            # imports the others, imported by none
+    }
+    for path, text in files.items():
+        (tmp_path / path).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / path).write_text(text)
+    digests = dict.fromkeys(files, "h")
+    got = source.import_closure(["cmtouch.a.b"], digests, tmp_path)
+    assert got == set(files) - {"cmtouch/g.py"}
+    assert source.import_closure(["cmtouch.e.f.G"], digests, tmp_path) == {
+        "cmtouch/__init__.py", "cmtouch/e/__init__.py", "cmtouch/e/f.py"}
+    nb = tmp_path / "n.ipynb"
+    nb.write_text(json.dumps({"cells": [{"cell_type": "code", "source": ["%matplotlib inline\n", "from cmtouch import c\n"]},
+                                        {"cell_type": "markdown", "source": ["import cmtouch.g"]}]}))
+    assert source.notebook_imports(nb) == {"cmtouch", "cmtouch.c"}
+    assert set(source.stage_library_files(nb, digests, tmp_path)) == {
+        "cmtouch/__init__.py", "cmtouch/c.py", "cmtouch/d.py", "cmtouch/e/__init__.py", "cmtouch/e/f.py"}
+    nb.write_text(json.dumps({"cells": [{"cell_type": "code", "source": ["from cmtouch import c\n", "x = (\n"]}]}))
+    assert source.stage_library_files(nb, digests, tmp_path) == digests  # does not parse: all of it
+
+
+def test_the_real_stages_depend_on_their_part_of_the_library():
+    files = source.library_files()
+    part = {nb: source.stage_library_files(pipeline.NOTEBOOKS / f"{nb}.ipynb", files)
+            for nb in ("01_collection", "02_pretraining", "04_tables")}
+    assert "cmtouch/objectives/cmc.py" in part["02_pretraining"] and "cmtouch/train/loop.py" in part["02_pretraining"]
+    assert "cmtouch/report/claims.py" not in part["02_pretraining"] and "cmtouch/sim/env.py" not in part["02_pretraining"]
+    assert "cmtouch/collect/mpo.py" in part["01_collection"]  # reached only through the policy registry's string
+    assert "cmtouch/report/claims.py" in part["04_tables"] and "cmtouch/report/claims.py" not in part["01_collection"]
+    assert all("requirements.lock" in p and "cmtouch/pipeline/keys.py" in p for p in part.values())
+
+
+def test_the_static_closure_covers_every_module_a_notebook_loads():
+    """Each notebook's imports, executed in a fresh interpreter, load no library module outside its closure."""
+    import subprocess
+    import sys
+
+    probe = (
+        "import ast, json, sys\n"
+        "cells = json.load(open(sys.argv[1]))['cells']\n"
+        "code = '\\n'.join(''.join(c['source']) for c in cells if c['cell_type'] == 'code')\n"
+        "code = '\\n'.join('' if l.lstrip().startswith(('%', '!')) else l for l in code.split('\\n'))\n"
+        "tree = ast.parse(code)\n"
+        "for node in ast.walk(tree):\n"
+        "    if isinstance(node, (ast.Import, ast.ImportFrom)):\n"
+        "        exec(compile(ast.Module([node], []), 'imports', 'exec'), {})\n"
+        "import cmtouch\n"
+        "print(json.dumps(sorted(getattr(m, '__file__', '') or '' for n, m in sys.modules.items()\n"
+        "                        if n == 'cmtouch' or n.startswith('cmtouch.'))))\n"
+    )
+    files = source.library_files()
+    for nb in sorted(pipeline.NOTEBOOKS.glob("*.ipynb")):
+        out = subprocess.run([sys.executable, "-c", probe, str(nb)], capture_output=True, text=True, check=True)
+        loaded = {Path(f).resolve().relative_to(source.REPO_ROOT).as_posix() for f in json.loads(out.stdout) if f}
+        assert loaded, nb.name
+        assert loaded <= set(source.stage_library_files(nb, files)), (nb.name, sorted(loaded - set(source.stage_library_files(nb, files))))
 
 
 def test_a_parameter_change_reruns_the_stage_and_what_needs_it(env):

@@ -12,21 +12,25 @@ Presets are validated before anything runs, and every problem is one line
 naming the file, the stage and the key (:mod:`cmtouch.pipeline.preset`).
 
 Stages are cached by content: a stage's key is the sha256 of its
-components: the notebook's bytes, its parameters, the library's source
-(:func:`cmtouch.source.library_digest`: every file of the ``cmtouch``
-package, ``requirements.lock``, ``pyproject.toml``, ``policies/``), and the
-keys of the stages it needs (:mod:`cmtouch.pipeline.keys`). A stage whose key
+components: the notebook's bytes, its parameters, the part of the library it
+depends on (:func:`cmtouch.source.stage_library_files`: the ``cmtouch``
+modules its notebook imports, followed through every import of the package;
+the package's ``__init__`` and this pipeline; every file that is not a
+module: assets, ``requirements.lock``, ``pyproject.toml``, ``policies/``),
+and the keys of the stages it needs (:mod:`cmtouch.pipeline.keys`). A stage whose key
 matches its record in ``runs/<preset>/.stages/`` and whose outputs are as the
 record lists them is skipped without starting a kernel. So a second run with
 nothing changed starts no kernel; an interrupted run resumes at the first
 stage without a matching record (and the stages themselves resume:
 collection and pretraining continue from what is on disk); changing one
 objective's parameters reruns that objective's pretraining and the stages
-that need it, nothing else; editing the library reruns every stage (each
-resumes what it can).
+that need it, nothing else; editing a module reruns the stages whose
+notebooks import it (directly or through other modules) and the stages that
+need them (each resumes what it can): a plotting module's edit reruns the
+stages that draw, not the collection.
 
-Each record stores the component hashes (and the library's per-file
-hashes), so ``--dry-run`` (``make reproduce DRY_RUN=1``) lists every stage
+Each record stores the component hashes (and the per-file hashes of its part
+of the library), so ``--dry-run`` (``make reproduce DRY_RUN=1``) lists every stage
 as ``cached`` or ``would run: <why>`` (never run, notebook / parameters /
 library (naming the files) / upstream changed, executed notebook missing,
 an output missing or changed) without starting a kernel.

@@ -1,12 +1,14 @@
 """A stage's content key, its record, and why a record does not match.
 
 A stage's key is the sha256 of its components: the notebook's bytes, its
-parameters, the library's source (:func:`cmtouch.source.library_digest`), the
-preset's name, the keys of the stages it needs, and the content of the
-committed files its ``reads`` parameter names (another preset's tables). Its record
-(``runs/<preset>/.stages/<name>.json``) stores the components and the
-library's per-file hashes, so a mismatch can be named: notebook, parameters
-(which), library (which files), upstream (which stages) changed.
+parameters, the part of the library's source it depends on (the modules its
+notebook imports, transitively, and what every stage depends on:
+:func:`cmtouch.source.stage_library_files`), the preset's name, the keys of
+the stages it needs, and the content of the committed files its ``reads``
+parameter names (another preset's tables). Its record
+(``runs/<preset>/.stages/<name>.json``) stores the components and that part's
+per-file hashes, so a mismatch can be named: notebook, parameters (which),
+library (which files), upstream (which stages) changed.
 """
 
 from __future__ import annotations
@@ -20,10 +22,11 @@ from cmtouch.files import sha256_file
 from cmtouch.paths import resolve
 from cmtouch.pipeline.notebook import notebook_defaults
 from cmtouch.pipeline.stage import PipelineError, Stage
-from cmtouch.source import changed_files, library_digest
+from cmtouch.source import changed_files, library_digest, stage_library_files
 
-#: Version of the record / key layout (a record of another version is rerun).
-KEY_FORMAT = 2
+#: Version of the record / key layout (a record of another version is rerun). 3: the library component
+#: is the stage's part of the library (2: all of it).
+KEY_FORMAT = 3
 
 
 def sha(data: bytes) -> str:
@@ -56,7 +59,8 @@ def stage_components(stage: Stage, preset: str, notebooks: Path, upstream: dict[
       preset: the preset's name.
       notebooks: the directory of the stage's notebook.
       upstream: stage name → key, for the stages it needs.
-      library: :func:`cmtouch.source.library_digest` (computed when not given).
+      library: :func:`cmtouch.source.library_digest` of the stage's
+        :func:`cmtouch.source.stage_library_files` (computed when not given).
     """
     try:
         notebook = sha((notebooks / stage.notebook).read_bytes())
@@ -67,7 +71,7 @@ def stage_components(stage: Stage, preset: str, notebooks: Path, upstream: dict[
         "preset": preset,
         "notebook": notebook,
         "parameters": sha(json.dumps(stage.parameters, sort_keys=True, default=str).encode()),
-        "library": library if library is not None else library_digest(),
+        "library": library if library is not None else library_digest(stage_library_files(notebooks / stage.notebook)),
         "upstream": {name: (upstream or {})[name] for name in sorted(stage.needs)},
     }
     reads = read_digests(stage, notebooks)
@@ -111,7 +115,7 @@ def record_reasons(record: dict | None, problem: str | None, components: dict, k
       record, problem: what :func:`read_record` returned.
       components, key: the stage's :func:`stage_components` and key now.
       out: the executed notebook.
-      library: the library's per-file hashes now.
+      library: per-file hashes of the stage's part of the library now.
       params: the stage's parameters now.
       unfinished: a run of the stage started and did not finish (its ``.running`` marker).
     """
@@ -122,8 +126,10 @@ def record_reasons(record: dict | None, problem: str | None, components: dict, k
     reasons = []
     if record.get("key") != key:
         old = record.get("components")
-        if not isinstance(old, dict) or old.get("format") != KEY_FORMAT:
+        if not isinstance(old, dict) or "format" not in old:
             reasons.append("record from an older pipeline (no component hashes)")
+        elif old.get("format") != KEY_FORMAT:
+            reasons.append(f"record from an older pipeline (key format {old.get('format')}, now {KEY_FORMAT})")
         else:
             reasons += _changed_components(record, old, components, library, params) or ["key changed"]
     if not out.is_file():

@@ -10,7 +10,7 @@ from cmtouch.pipeline.keys import components_key, read_record, record_reasons, s
 from cmtouch.pipeline.notebook import notebook_parameters
 from cmtouch.pipeline.outputs import latest_claims, output_reasons
 from cmtouch.pipeline.stage import Context, Stage
-from cmtouch.source import library_digest, library_files
+from cmtouch.source import library_digest, library_files, stage_library_files
 
 
 @dataclass
@@ -26,7 +26,8 @@ class StagePlan:
       reasons: why it would run (empty when cached).
       out: the executed notebook's path.
       record: the stage record's path.
-      library_files: the library's per-file hashes (shared by the plans of one call).
+      library_files: per-file hashes of the part of the library the stage depends on
+        (:func:`cmtouch.source.stage_library_files`).
       claimed: output keys that other stages' records list (not this stage's to claim by time alone).
       listed: output key → its digest (sha256, or link target) in this stage's record, however old.
     """
@@ -68,7 +69,7 @@ def injected_parameters(ctx: Context) -> dict[str, str]:
 def plan(ctx: Context, stages: list[Stage], force: bool = False) -> list[StagePlan]:
     """Decides, for every stage, cached or would run and why; starts no kernel, writes nothing."""
     files = library_files()
-    library = library_digest(files)
+    parts: dict[str, dict[str, str]] = {}  # notebook → the part of the library its stages depend on
     keys: dict[str, str] = {}
     out_plans = []
     read = {stage.name: read_record(ctx.records / f"{stage.name}.json") for stage in stages}
@@ -77,19 +78,22 @@ def plan(ctx: Context, stages: list[Stage], force: bool = False) -> list[StagePl
         declared = notebook_parameters(ctx.notebooks / stage.notebook)
         params = {**stage.parameters, **{k: v for k, v in injected_parameters(ctx).items() if k in declared}}
         full = Stage(stage.name, stage.notebook, params, stage.needs)
-        components = stage_components(full, ctx.preset, ctx.notebooks, keys, library)
+        if stage.notebook not in parts:
+            parts[stage.notebook] = stage_library_files(ctx.notebooks / stage.notebook, files)
+        stage_files = parts[stage.notebook]
+        components = stage_components(full, ctx.preset, ctx.notebooks, keys, library_digest(stage_files))
         key = components_key(components)
         keys[stage.name] = key
         out = ctx.runs_dir / f"{stage.name}.ipynb"
         record_path = ctx.records / f"{stage.name}.json"
         record, problem = read[stage.name]
         unfinished = record_path.with_suffix(".running").is_file()
-        reasons = record_reasons(record, problem, components, key, out, files, params, unfinished)
+        reasons = record_reasons(record, problem, components, key, out, stage_files, params, unfinished)
         if record is not None and not problem:
             reasons += output_reasons(ctx, stage.name, record, latest, out)
         if force:
             reasons = ["forced (--force)"] + reasons
         claimed = frozenset(k for k, owner in latest.items() if owner != stage.name)
-        out_plans.append(StagePlan(full, key, components, not reasons, reasons, out, record_path, files, claimed,
+        out_plans.append(StagePlan(full, key, components, not reasons, reasons, out, record_path, stage_files, claimed,
                                    listed_outputs(record)))
     return out_plans

@@ -49,6 +49,7 @@ import numpy as np
 import pandas as pd
 
 from cmtouch.evaluate.results import EpisodeOutcomes
+from cmtouch.evaluate.scaling import PAPER_TOUCH_STEPS
 from cmtouch.evaluate.stats import (
     CELL_KEYS,
     FACTOR_NAMES,
@@ -61,7 +62,7 @@ from cmtouch.evaluate.stats import (
 )
 from cmtouch.files import atomic_write_text
 from cmtouch.report.claim_cells import Cell, align, paired_cells, stacked
-from cmtouch.report.paper_numbers import CROSS_MODAL_PAPER_METHODS, PAPER_PRETRAIN_TOUCH_STEPS, paper_method_name
+from cmtouch.report.paper_numbers import CROSS_MODAL_PAPER_METHODS, paper_method_name
 
 CROSS_MODAL = "*cross-modal*"
 NOT_TESTED = "not tested"
@@ -391,7 +392,7 @@ def budget_text(low: float, high: float) -> str:
         return "no pretraining"
 
     def share(steps: float) -> str:
-        ratio = PAPER_PRETRAIN_TOUCH_STEPS / steps
+        ratio = PAPER_TOUCH_STEPS / steps
         return f"1/{ratio:,.0f}" if ratio >= 1 else f"{1 / ratio:.2g}×"
 
     return share(low) if low == high else f"{share(low)}–{share(high)}"

@@ -23,9 +23,6 @@ from collections.abc import Mapping
 
 from cmtouch.data.splits import SHOTS
 
-#: The paper's pretraining compute in touch steps (its setting: 300 000 steps of 16 sequences × 200 steps).
-PAPER_PRETRAIN_TOUCH_STEPS = 300_000 * 16 * 200
-
 # Paper row names, in the paper's row order.
 PAPER_METHODS: tuple[str, ...] = ("CM-CPC", "CM-CPC-H", "CM-GEN", "CMC", "CMDC", "L3-NET", "TCN", "scratch")
 CROSS_MODAL_PAPER_METHODS: tuple[str, ...] = PAPER_METHODS[:-1]
