@@ -10,7 +10,9 @@ a record can name *which* file changed (:func:`changed_files`).
 A pipeline stage is keyed by less than the whole library: by the part its
 notebook can execute (:func:`stage_library_files`): the modules its code
 cells import, followed through every import statement of the package
-(function-level ones and module names written as strings included), plus
+(function-level ones and module names written as strings included), the
+library files those modules name as paths (a checkpoint hashes the training
+code: ``"cmtouch/models"``), plus
 what every stage depends on (the package's ``__init__``, the pipeline that
 runs the kernel, every file that is not a module: assets, the lock file,
 the policies). Editing a plotting module then reruns the stages that draw,
@@ -88,8 +90,12 @@ PACKAGE = "cmtouch"
 #: Parts of the package every stage depends on whatever it imports: the package's ``__init__`` (run by
 #: every import) and the pipeline that starts the kernel and passes its parameters.
 EVERY_STAGE = ("cmtouch/__init__.py", "cmtouch/pipeline/")
-#: A module named in a string (``"cmtouch.collect.mpo:MPOPolicy"``, ``-m cmtouch.train.cli``): imported later.
+#: A module named in a string (``"cmtouch.collect.mpo:MPOPolicy"``, ``-m cmtouch.train``): imported later
+#: (a package named so may be run as ``python -m``: its ``__main__`` counts too).
 _MODULE_STRING = re.compile(rf"^({PACKAGE}(?:\.[A-Za-z_]\w*)*)(?::[A-Za-z_]\w*)?$")
+#: A library path in a string (``"cmtouch/models"``): the module reads those files (a checkpoint hashes
+#: the training code), so the stage depends on all of them.
+_PATH_STRING = re.compile(rf"^{PACKAGE}(?:/[\w.-]+)+/?$")
 
 
 def _module_path(name: str, files: Mapping[str, str]) -> str | None:
@@ -115,13 +121,20 @@ def _imported_names(tree: ast.AST, package: str) -> set[str]:
             names.add(base)
             names |= {f"{base}.{alias.name}" for alias in node.names}  # `from pkg import module`
         elif isinstance(node, ast.Constant) and isinstance(node.value, str) and (m := _MODULE_STRING.match(node.value)):
-            names.add(m.group(1))
+            names |= {m.group(1), m.group(1) + ".__main__"}
     return {n for n in names if n == PACKAGE or n.startswith(PACKAGE + ".")}
 
 
+def _named_paths(tree: ast.AST) -> set[str]:
+    """Library paths that ``tree`` names in strings (files or directories it reads)."""
+    return {node.value.rstrip("/") for node in ast.walk(tree)
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and _PATH_STRING.match(node.value)}
+
+
 def import_closure(names: Iterable[str], files: Mapping[str, str], root: str | os.PathLike[str] | None = None) -> set[str]:
-    """Library files that importing ``names`` can execute: their modules, their parent packages, and
-    everything those import, transitively (statically: every import statement, wherever it is).
+    """Library files that importing ``names`` can execute or read: their modules, their parent packages,
+    everything those import, transitively (statically: every import statement, wherever it is), and
+    every library file under a path those modules name in a string (``"cmtouch/models"``).
 
     A name that is an attribute, not a module (``cmtouch.train.PretrainConfig``), counts as its module.
 
@@ -131,6 +144,7 @@ def import_closure(names: Iterable[str], files: Mapping[str, str], root: str | o
     root = Path(root) if root is not None else REPO_ROOT
     seen: set[str] = set()
     paths: set[str] = set()
+    read: set[str] = set()
     todo = list(names)
     while todo:
         parts = todo.pop().split(".")
@@ -144,8 +158,10 @@ def import_closure(names: Iterable[str], files: Mapping[str, str], root: str | o
         paths.add(path)
         todo += [".".join(module.split(".")[:k]) for k in range(1, module.count(".") + 1)]  # parents run first
         package = module if path.endswith("__init__.py") else module.rpartition(".")[0]
-        todo += _imported_names(ast.parse((root / path).read_text(), filename=path), package)
-    return paths
+        tree = ast.parse((root / path).read_text(), filename=path)
+        todo += _imported_names(tree, package)
+        read |= _named_paths(tree)
+    return paths | {f for f in files if any(f == r or f.startswith(r + "/") for r in read)}
 
 
 def notebook_imports(notebook: str | os.PathLike[str]) -> set[str]:

@@ -152,13 +152,21 @@ def test_the_import_closure_follows_every_kind_of_import(tmp_path):
         "cmtouch/e/__init__.py": "",
         "cmtouch/e/f.py": "import os\n",
         "cmtouch/g.py": "import cmtouch.a\n",                            # imports the others, imported by none
+        "cmtouch/h/__init__.py": "CODE = ('cmtouch/k',)\nRUN = ['-m', 'cmtouch.m']\n",  # reads k, runs m
+        "cmtouch/h/x.py": "",
+        "cmtouch/k/y.py": "import cmtouch.g\n",                          # read as data: not followed
+        "cmtouch/m/__init__.py": "",
+        "cmtouch/m/__main__.py": "",
     }
     for path, text in files.items():
         (tmp_path / path).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / path).write_text(text)
     digests = dict.fromkeys(files, "h")
     got = source.import_closure(["cmtouch.a.b"], digests, tmp_path)
-    assert got == set(files) - {"cmtouch/g.py"}
+    assert got == {"cmtouch/__init__.py", "cmtouch/a/__init__.py", "cmtouch/a/b.py", "cmtouch/c.py", "cmtouch/d.py",
+                   "cmtouch/e/__init__.py", "cmtouch/e/f.py"}
+    assert source.import_closure(["cmtouch.h"], digests, tmp_path) == {
+        "cmtouch/__init__.py", "cmtouch/h/__init__.py", "cmtouch/k/y.py", "cmtouch/m/__init__.py", "cmtouch/m/__main__.py"}
     assert source.import_closure(["cmtouch.e.f.G"], digests, tmp_path) == {
         "cmtouch/__init__.py", "cmtouch/e/__init__.py", "cmtouch/e/f.py"}
     nb = tmp_path / "n.ipynb"
@@ -180,6 +188,9 @@ def test_the_real_stages_depend_on_their_part_of_the_library():
     assert "cmtouch/collect/mpo.py" in part["01_collection"]  # reached only through the policy registry's string
     assert "cmtouch/report/claims.py" in part["04_tables"] and "cmtouch/report/claims.py" not in part["01_collection"]
     assert all("requirements.lock" in p and "cmtouch/pipeline/keys.py" in p for p in part.values())
+    # a checkpoint hashes the training code (TRAINING_CODE): pretraining depends on every file of it
+    training = {f for f in files if f.startswith(("cmtouch/models/", "cmtouch/objectives/", "cmtouch/train/"))}
+    assert "cmtouch/train/__main__.py" in training and training <= set(part["02_pretraining"])
 
 
 def test_the_static_closure_covers_every_module_a_notebook_loads():
