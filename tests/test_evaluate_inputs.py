@@ -212,4 +212,6 @@ def test_curve_bands_treat_the_seeds_as_crossed() -> None:
     assert np.isnan(one["ci_low"].iloc[0]) and one["mean"].iloc[0] == pytest.approx(np.mean([r["accuracy"] for r in rows[:3]]))
     from cmtouch.report import compute_curve as figure
 
-    assert figure._tick(both, "props:all", 600) == "600\n1/4,000"
+    assert figure._share(both, "props:all", 600) == "1/4,000"
+    assert figure._spaced([0, 9, 38, 150, 400, 500, 600]) == [0, 9, 38, 150, 600]  # 400 / 500 would overprint 600
+    assert figure._spaced([0, 100, 200, 400, 800, 1600, 3200]) == [0, 100, 200, 400, 800, 1600, 3200]

@@ -30,8 +30,11 @@ __all__ = ["CurveInputs", "curve_results", "plot", "reference_lines", "summarize
 def plot(summary: pd.DataFrame, references: pd.DataFrame, stem: str | os.PathLike[str], title: str = "") -> list[Path]:
     """One panel per (dataset, shot): accuracy vs pretraining steps per objective.
 
-    Bands: the 95 % interval over pretraining × few-shot seeds (``summarize``); tick labels
-    give each step's share of the paper's pretraining compute where the summary has it.
+    Lines: the mean over pretraining × few-shot seeds. Error bars at the last step only: the 95 % interval
+    over those seeds crossed (``summarize``); with two pretraining seeds they span tens of points, and a
+    band per objective at every step hid the lines under one another. The y range follows the means (bars
+    may run past it, they are clipped at the panel's edge). The x label gives the last step's share of the
+    paper's pretraining compute where the summary has it.
     """
     import matplotlib.pyplot as plt
 
@@ -43,27 +46,36 @@ def plot(summary: pd.DataFrame, references: pd.DataFrame, stem: str | os.PathLik
     colours = plt.get_cmap("tab10")
     methods = list(dict.fromkeys(summary["method"]))
     for i, tgt in enumerate(targets):
+        steps = sorted(summary.loc[summary["target"] == tgt, "pretrain_step"].unique())
         for j, k in enumerate(shots):
             ax = axes[i][j]
+            levels: list[float] = []
             for c, m in enumerate(methods):
                 d = summary[(summary["target"] == tgt) & (summary["shot"] == k) & (summary["method"] == m)].sort_values("pretrain_step")
                 if d.empty:
                     continue
                 x = d["pretrain_step"].clip(lower=0) + 1  # log axis: step 0 is drawn at 1
                 ax.plot(x, d["mean"] * 100, "o-", ms=3, lw=1.2, color=colours(c % 10), label=display_name(m))
-                ax.fill_between(x, (d["ci_low"] * 100).clip(0, 100), (d["ci_high"] * 100).clip(0, 100),
-                                color=colours(c % 10), alpha=0.08, lw=0)
+                levels += list(d["mean"] * 100)
+                last = d.iloc[-1]
+                if np.isfinite(last["ci_low"]) and np.isfinite(last["ci_high"]):
+                    xb = (last["pretrain_step"] + 1) * 1.06 ** (c + 1)  # dodged right of the last step
+                    ax.errorbar(xb, last["mean"] * 100, yerr=[[(last["mean"] - last["ci_low"]) * 100],
+                                                              [(last["ci_high"] - last["mean"]) * 100]],
+                                fmt="none", ecolor=colours(c % 10), elinewidth=0.9, capsize=1.5)
             for m, style in (("raw", "--"), ("scratch", ":")):
                 r = references[(references["target"] == tgt) & (references["shot"] == k) & (references["method"] == m)]
                 if not r.empty:
                     ax.axhline(float(r["accuracy"].iloc[0]) * 100, ls=style, c="k", lw=1, label=m)
+                    levels.append(float(r["accuracy"].iloc[0]) * 100)
             ax.set_xscale("log")
-            steps = sorted(summary.loc[summary["target"] == tgt, "pretrain_step"].unique())
-            ax.set_xticks([s + 1 for s in steps], [_tick(summary, tgt, s) for s in steps])
+            ticks = _spaced(steps)
+            ax.set_xticks([s + 1 for s in ticks], [str(s) for s in ticks])
             ax.minorticks_off()
-            ax.set_ylim(0, 100)
+            if levels:
+                ax.set_ylim(max(0.0, min(levels) - 10), min(100.0, max(levels) + 10))
             ax.set_title(f"{tgt} · {k}-shot", fontsize=9)
-            ax.set_xlabel("pretraining steps (log scale; 0 = untrained)", fontsize=8)
+            ax.set_xlabel(_x_label(summary, tgt, steps[-1]) if steps else "pretraining steps", fontsize=8)
             ax.set_ylabel("accuracy %", fontsize=8)
             ax.tick_params(labelsize=7)
     handles, labels = axes[0][0].get_legend_handles_labels()
@@ -73,9 +85,29 @@ def plot(summary: pd.DataFrame, references: pd.DataFrame, stem: str | os.PathLik
     return save_figure(fig, stem)
 
 
-def _tick(summary: pd.DataFrame, target: str, step: int) -> str:
-    """``"600"`` and, when known, its share of the paper's compute below (``"1/4000"``)."""
+def _spaced(steps: list[int], min_decades: float = 0.2) -> list[int]:
+    """The steps to label on a log axis (step 0 at 1): the first, the last, and those in between at least
+    ``min_decades`` from their labelled neighbours, so that 400 / 500 / 600 do not print over each other."""
+    if len(steps) <= 2:
+        return list(steps)
+    pos = {s: np.log10(s + 1) for s in steps}
+    out = [steps[0]]
+    for s in steps[1:-1]:
+        if pos[s] - pos[out[-1]] >= min_decades and pos[steps[-1]] - pos[s] >= min_decades:
+            out.append(s)
+    return [*out, steps[-1]]
+
+
+def _x_label(summary: pd.DataFrame, target: str, step: int) -> str:
+    """The x label; with the last step's share of the paper's compute when known (``1/4,000``)."""
+    base = "pretraining steps (log scale; 0 = untrained)"
+    share = _share(summary, target, step)
+    return base if share is None else f"{base}\n{step} steps = {share} of the paper's compute"
+
+
+def _share(summary: pd.DataFrame, target: str, step: int) -> str | None:
+    """``"1/4,000"``: ``step``'s share of the paper's pretraining compute, or None when the summary lacks it."""
     share = summary.loc[(summary["target"] == target) & (summary["pretrain_step"] == step)].get("paper_compute_share")
     if share is None or not np.isfinite(share.max()) or share.max() <= 0:
-        return str(step)
-    return f"{step}\n1/{1 / share.max():,.0f}"
+        return None
+    return f"1/{1 / share.max():,.0f}"
