@@ -106,7 +106,8 @@ def test_the_rule_over_an_earlier_range_reads_only_its_checkpoints(tmp_path: Pat
     assert set(per_run["last_step"]) == {1600} and set(per_run["n_steps"]) == {5}
     full = scaling.slopes(table)
     assert not np.allclose(full["slope"], per_run["slope"])  # the 3 200-step points are left out
-    paths = scaling.write(tmp_path, results, table, full, scaling.verdicts(full), earlier={1600: (per_run, verdict_table)})
+    paths = scaling.write(tmp_path, results, table, full, scaling.verdicts(full))
+    paths |= scaling.write_earlier(tmp_path, {1600: (per_run, verdict_table)})
     assert "steps 100–1600); levels at step 1600" in paths["verdicts_to1600"].read_text()
     assert "steps 100–3200); levels at step 3200" in paths["verdicts"].read_text()
     with pytest.raises(ValueError, match="no checkpoint at step 1000"):
@@ -229,4 +230,4 @@ def test_a_released_encoder_is_scored_like_any_frozen_encoder_without_pretrainin
     enc = released_encoder("released-gen")
     x = torch.randn(2, 5, 63)
     assert torch.equal(enc.frozen(enc.source_stats)(x), cmtouch.load_pretrained("gen")(x))
-    assert enc.touch_steps == 1600 * 8 * 50
+    assert enc.touch_steps == 3200 * 8 * 50  # the committed release: the props arm's 3 200-step encoder

@@ -291,13 +291,8 @@ def verdict_markdown(verdict_table: pd.DataFrame, min_step: int, max_step: int) 
 
 
 def write(out_dir: str | os.PathLike[str], results: pd.DataFrame, table: pd.DataFrame, per_run: pd.DataFrame,
-          verdict_table: pd.DataFrame, min_step: int = SLOPE_MIN_STEP,
-          earlier: Mapping[int, tuple[pd.DataFrame, pd.DataFrame]] | None = None) -> dict[str, Path]:
-    """Writes the study's tables under ``out_dir/tables/`` (CSV and a Markdown verdict table).
-
-    ``earlier`` maps a max step to its :func:`up_to` reading, written as
-    ``scaling_{slopes,verdicts}_to<step>.{csv,md}`` (paths keyed ``verdicts_to<step>``).
-    """
+          verdict_table: pd.DataFrame, min_step: int = SLOPE_MIN_STEP) -> dict[str, Path]:
+    """Writes the study's tables under ``out_dir/tables/`` (CSV and a Markdown verdict table)."""
     from cmtouch.files import atomic_write_text
 
     tables = Path(out_dir) / "tables"
@@ -308,7 +303,19 @@ def write(out_dir: str | os.PathLike[str], results: pd.DataFrame, table: pd.Data
     atomic_write_text(paths["runs"], table.to_csv(index=False, float_format="%.4f"))
     atomic_write_text(paths["slopes"], per_run.to_csv(index=False, float_format="%.4f"))
     atomic_write_text(paths["verdicts"], verdict_markdown(verdict_table, min_step, int(table["pretrain_step"].max())))
-    for max_step, (part_runs, part_verdicts) in (earlier or {}).items():
+    return paths
+
+
+def write_earlier(out_dir: str | os.PathLike[str], earlier: Mapping[int, tuple[pd.DataFrame, pd.DataFrame]],
+                  min_step: int = SLOPE_MIN_STEP) -> dict[str, Path]:
+    """Writes each :func:`up_to` reading (max step → per-run slopes, verdicts) beside :func:`write`'s tables,
+    as ``scaling_{slopes,verdicts}_to<step>.{csv,md}`` (paths keyed ``slopes_to<step>``, ``verdicts_to<step>``)."""
+    from cmtouch.files import atomic_write_text
+
+    tables = Path(out_dir) / "tables"
+    tables.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for max_step, (part_runs, part_verdicts) in earlier.items():
         paths[f"slopes_to{max_step}"] = tables / f"scaling_slopes_to{max_step}.csv"
         paths[f"verdicts_to{max_step}"] = tables / f"scaling_verdicts_to{max_step}.md"
         atomic_write_text(paths[f"slopes_to{max_step}"], part_runs.to_csv(index=False, float_format="%.4f"))
