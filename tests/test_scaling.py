@@ -114,6 +114,19 @@ def test_the_rule_over_an_earlier_range_reads_only_its_checkpoints(tmp_path: Pat
         scaling.up_to(table, 1000)
 
 
+def test_the_slopes_read_back_give_the_verdict_table_to_the_digit(tmp_path: Path) -> None:
+    """The findings recompute the verdicts from scaling_slopes.csv: the same strings as scaling_verdicts.md."""
+    per_run = pd.DataFrame(dict(arm=["gen"] * 3 + ["gen-shuffled"] * 2, pretrain_seed=[0, 1, 2, 0, 1],
+                                slope=[0.54332, 0.31228, 0.56938, -0.5734, -0.7433],  # mean 0.474993: a tie at 4 decimals
+                                last_step=1600, delta0_last=[4.3889, 2.7361, 3.1667, -3.1, -4.5],
+                                delta_raw_last=[4.7361, 4.2639, 3.9583, -2.8, -3.0], n_steps=5))
+    results = synthetic_results({"gen": [1.0]})
+    paths = scaling.write(tmp_path, results, scaling.run_table(results), per_run, scaling.verdicts(per_run))
+    back = pd.read_csv(paths["slopes"])
+    cols = ["arm", "slope", "delta0_last", "delta_raw_last"]
+    assert scaling.verdicts(back)[cols].equals(scaling.verdicts(per_run)[cols])
+
+
 def test_the_slope_rule_on_null_data_errs_at_its_nominal_rate() -> None:
     """No growth, noisy cells: the rule says "grows" or "shrinks" in ~5 % of studies of 3 seeds."""
     rng = np.random.default_rng(0)

@@ -35,6 +35,10 @@ PAPER_TOUCH_STEPS = 300_000 * 16 * 200
 SLOPE_MIN_STEP = 100
 #: A slope interval inside ±FLAT_MARGIN points per doubling reads "flat".
 FLAT_MARGIN = 0.5
+#: The per-run slopes CSV's number format: the findings' budget table reads it back and recomputes the
+#: verdicts, so it keeps enough digits for its means to round as the verdict table's (4 decimals did not:
+#: a mean of 0.47500 printed +0.48 there and +0.47 here).
+SLOPES_FORMAT = "%.10g"
 RAW = "raw"
 
 
@@ -301,7 +305,7 @@ def write(out_dir: str | os.PathLike[str], results: pd.DataFrame, table: pd.Data
              "slopes": tables / "scaling_slopes.csv", "verdicts": tables / "scaling_verdicts.md"}
     atomic_write_text(paths["results"], results.to_csv(index=False, float_format="%.6g"))
     atomic_write_text(paths["runs"], table.to_csv(index=False, float_format="%.4f"))
-    atomic_write_text(paths["slopes"], per_run.to_csv(index=False, float_format="%.4f"))
+    atomic_write_text(paths["slopes"], per_run.to_csv(index=False, float_format=SLOPES_FORMAT))
     atomic_write_text(paths["verdicts"], verdict_markdown(verdict_table, min_step, int(table["pretrain_step"].max())))
     return paths
 
@@ -318,7 +322,7 @@ def write_earlier(out_dir: str | os.PathLike[str], earlier: Mapping[int, tuple[p
     for max_step, (part_runs, part_verdicts) in earlier.items():
         paths[f"slopes_to{max_step}"] = tables / f"scaling_slopes_to{max_step}.csv"
         paths[f"verdicts_to{max_step}"] = tables / f"scaling_verdicts_to{max_step}.md"
-        atomic_write_text(paths[f"slopes_to{max_step}"], part_runs.to_csv(index=False, float_format="%.4f"))
+        atomic_write_text(paths[f"slopes_to{max_step}"], part_runs.to_csv(index=False, float_format=SLOPES_FORMAT))
         atomic_write_text(paths[f"verdicts_to{max_step}"], verdict_markdown(part_verdicts, min_step, max_step))
     return paths
 
