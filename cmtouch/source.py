@@ -22,6 +22,7 @@ not the collection.
 from __future__ import annotations
 
 import ast
+import functools
 import hashlib
 import json
 import os
@@ -131,12 +132,24 @@ def _named_paths(tree: ast.AST) -> set[str]:
             if isinstance(node, ast.Constant) and isinstance(node.value, str) and _PATH_STRING.match(node.value)}
 
 
+@functools.lru_cache(maxsize=4096)
+def _module_refs(root: str, path: str, digest: str) -> tuple[frozenset[str], frozenset[str]]:
+    """(module names, library paths) that the module at ``path`` imports or names; parsed once per content
+    (``digest`` keys the cache, so an edited file is parsed again): every stage's closure walks the same modules."""
+    tree = ast.parse((Path(root) / path).read_text(), filename=path)
+    module = path.removesuffix(".py").removesuffix("/__init__").replace("/", ".")
+    package = module if path.endswith("__init__.py") else module.rpartition(".")[0]
+    return frozenset(_imported_names(tree, package)), frozenset(_named_paths(tree))
+
+
 def import_closure(names: Iterable[str], files: Mapping[str, str], root: str | os.PathLike[str] | None = None) -> set[str]:
     """Library files that importing ``names`` can execute or read: their modules, their parent packages,
     everything those import, transitively (statically: every import statement, wherever it is), and
     every library file under a path those modules name in a string (``"cmtouch/models"``).
 
     A name that is an attribute, not a module (``cmtouch.train.PretrainConfig``), counts as its module.
+    ``files`` maps each library file to its content hash (:func:`library_files`): a module is parsed once
+    per hash.
 
     Raises:
       SyntaxError: a module of the closure does not parse (the caller keys by the whole library).
@@ -157,10 +170,9 @@ def import_closure(names: Iterable[str], files: Mapping[str, str], root: str | o
         assert path is not None
         paths.add(path)
         todo += [".".join(module.split(".")[:k]) for k in range(1, module.count(".") + 1)]  # parents run first
-        package = module if path.endswith("__init__.py") else module.rpartition(".")[0]
-        tree = ast.parse((root / path).read_text(), filename=path)
-        todo += _imported_names(tree, package)
-        read |= _named_paths(tree)
+        imported, named = _module_refs(str(root), path, files[path])
+        todo += imported
+        read |= named
     return paths | {f for f in files if any(f == r or f.startswith(r + "/") for r in read)}
 
 
