@@ -53,6 +53,8 @@ import torch  # noqa: E402
 from torch import nn  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
+from cmtouch.evaluate.features import EXTRACT_BATCH_SIZE  # noqa: E402
+
 #: Ratios below this get a "why not higher / what it would take" note (the issue's goal).
 TARGET = 0.70
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,7 +84,7 @@ class Sizes:
     fewshot_steps: int = 300
     extract_episodes: int = 1440  # the small preset's props training pool (48 × 30)
     extract_steps: int = 200
-    extract_batches: tuple[int, ...] = (64, 256)
+    extract_batches: tuple[int, ...] = (EXTRACT_BATCH_SIZE, 256)
 
 
 FULL = Sizes()
@@ -610,8 +612,11 @@ def extraction_row(m: ExtractMeasure, matmul: float, sizes: Sizes, best: float) 
     return dataclasses.replace(row, note=(
         f"the LSTM runs {m.steps} dependent steps of [{m.batch}, 128] × [128, 512] matmuls, too small to reach the "
         f"matmul's rate, and its gates are element-wise work the count leaves out; the best batch here reaches "
-        f"{best:.1f} GFLOP/s. Higher takes the best measured batch size everywhere and fewer passes (one per "
-        f"weights and data)") if row.ratio < TARGET else "")
+        f"{best:.1f} GFLOP/s. " + (
+            "This is the pipeline's batch (EXTRACT_BATCH_SIZE); higher takes fewer, larger matmuls per step "
+            "(a fused LSTM kernel) or a GPU" if m.batch == EXTRACT_BATCH_SIZE else
+            f"The pipeline extracts at batch {EXTRACT_BATCH_SIZE}, the measured best, once per weights and data")
+    ) if row.ratio < TARGET else "")
 
 
 # ----------------------------------------------------------------------------

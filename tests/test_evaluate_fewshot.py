@@ -12,6 +12,7 @@ from torch import nn
 from cmtouch.evaluate import features as F
 from cmtouch.evaluate import fewshot as FS
 from cmtouch.evaluate import fit_loop, probes, stacked
+from cmtouch.models.touch import TouchEncoder
 
 torch.set_num_threads(1)
 FAST = FS.FewShotConfig(hidden=(32, 32), lr=3e-3, steps=150, eval_every=25, patience=3,
@@ -51,6 +52,21 @@ def test_pooling_last_and_mean():
         F.extract_features(enc, x, pooling="max")
     with pytest.raises(ValueError, match=r"\[N, T, D\]"):
         F.extract_features(enc, x[0])
+
+
+def test_extraction_batch_size_changes_no_feature_of_the_paper_encoder():
+    # The cache key leaves the batch size out, so a cache written at one size must hold what any other
+    # size computes: the paper's touch encoder (MLP + LSTM) at the default (64), at 256 (the old
+    # default) and one episode at a time; 150 episodes leave a partial last batch at every size.
+    torch.manual_seed(0)
+    enc = TouchEncoder()
+    x = np.random.default_rng(1).normal(size=(150, 40, 63)).astype(np.float32)
+    ref = F.extract_poolings(enc, x, batch_size=1)
+    assert F.EXTRACT_BATCH_SIZE == 64
+    for size in (F.EXTRACT_BATCH_SIZE, 256):
+        got = F.extract_poolings(enc, x, batch_size=size)
+        for pooling in F.POOLINGS:
+            np.testing.assert_allclose(got[pooling], ref[pooling], rtol=0, atol=1e-5, err_msg=f"{pooling} at {size}")
 
 
 def test_raw_features_are_mean_and_max_over_time():

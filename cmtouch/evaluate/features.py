@@ -44,8 +44,13 @@ from cmtouch.models.touch import TOUCH_INPUT_DIM
 POOLINGS: tuple[str, ...] = ("last", "mean", "last+mean")
 RAW_FEATURES: tuple[str, ...] = ("mean+max", "last")
 _CACHE_VERSION = 2  # 2: keyed by the weights digest, every pooling in one file
-#: Episodes per forward pass of a feature extraction unless the caller says otherwise.
-EXTRACT_BATCH_SIZE = 256
+#: Episodes per forward pass of a feature extraction unless the caller says otherwise. Measured with
+#: one thread, the paper's touch encoder over 200-step episodes, every pooling: 64 ran 1.44× faster
+#: than 256 on the AVX2 AMD EPYC (issue 19, docs/performance.md); on an AVX-512 + BF16 AMD EPYC
+#: (2026-12-24, beside a busy pipeline, CPU time) 32–64 ran 1.55× faster than 256, 16 1.49×, 128
+#: 1.33×: at 256 the LSTM's per-step work outgrows the core's cache. The features do not depend on it
+#: (tests/test_evaluate_fewshot.py checks 64 and 256 against one episode at a time).
+EXTRACT_BATCH_SIZE = 64
 
 
 def stack_touch_inputs(episodes: list[Mapping[str, Any]]) -> np.ndarray:
