@@ -231,6 +231,18 @@ def test_a_parameter_change_reruns_the_stage_and_what_needs_it(env):
     assert pipeline.run("p", **dirs) == ALL[1:] == calls
 
 
+def test_workers_rerun_nothing_but_other_parameters_do(env):
+    # workers spread a stage over processes and write the same files (EXECUTION_ONLY); num_threads does not.
+    repo, calls, dirs = env
+    pipeline.run("p", **dirs)
+    (pipeline.PRESETS / "p.yaml").write_text(PRESET.replace("{steps: 3}", "{steps: 3, workers: 2}"))
+    assert set(statuses(dirs).values()) == {"cached"}
+    (pipeline.PRESETS / "p.yaml").write_text(PRESET.replace("{steps: 3}", "{steps: 3, workers: 2, num_threads: 1}"))
+    s = statuses(dirs)
+    assert s["02_pretraining-l3"] == "would run: parameters changed (num_threads)"
+    assert s["00_environment"] == "cached"
+
+
 def test_a_notebook_edit_and_a_missing_output_are_named(env):
     repo, calls, dirs = env
     pipeline.run("p", **dirs)

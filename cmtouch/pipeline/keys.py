@@ -1,7 +1,7 @@
 """A stage's content key, its record, and why a record does not match.
 
 A stage's key is the sha256 of its components: the notebook's bytes, its
-parameters, the part of the library's source it depends on (the modules its
+parameters (but not :data:`EXECUTION_ONLY` ones), the part of the library's source it depends on (the modules its
 notebook imports, transitively, and what every stage depends on:
 :func:`cmtouch.source.stage_library_files`), the preset's name, the keys of
 the stages it needs, and the content of the committed files its ``reads``
@@ -25,8 +25,16 @@ from cmtouch.pipeline.stage import PipelineError, Stage
 from cmtouch.source import changed_files, library_digest, stage_library_files
 
 #: Version of the record / key layout (a record of another version is rerun). 3: the library component
-#: is the stage's part of the library (2: all of it).
-KEY_FORMAT = 3
+#: is the stage's part of the library (2: all of it). 4: execution-only parameters left out.
+KEY_FORMAT = 4
+
+#: Parameters that say how a stage spreads its work over processes, never what it writes: every
+#: notebook's ``workers`` writes the same files as one process (collection: tests/test_collect_runner.py,
+#: pretraining: tests/test_pretrain_plan.py and tests/test_scaling.py, few-shot and scaling scores:
+#: tests/test_evaluate_workers.py and tests/test_scaling.py). They are left out of the key, so moving a
+#: preset to a machine with more cores reruns nothing. ``num_threads`` stays in: a torch op's thread
+#: count can change its float summation order.
+EXECUTION_ONLY: frozenset[str] = frozenset({"workers"})
 
 
 def sha(data: bytes) -> str:
@@ -70,7 +78,8 @@ def stage_components(stage: Stage, preset: str, notebooks: Path, upstream: dict[
         "format": KEY_FORMAT,
         "preset": preset,
         "notebook": notebook,
-        "parameters": sha(json.dumps(stage.parameters, sort_keys=True, default=str).encode()),
+        "parameters": sha(json.dumps({k: v for k, v in stage.parameters.items() if k not in EXECUTION_ONLY},
+                                     sort_keys=True, default=str).encode()),
         "library": library if library is not None else library_digest(stage_library_files(notebooks / stage.notebook)),
         "upstream": {name: (upstream or {})[name] for name in sorted(stage.needs)},
     }
@@ -146,7 +155,8 @@ def _changed_components(record: dict, old: dict, components: dict, library: dict
     if old.get("parameters") != components["parameters"]:
         before = record.get("parameters")
         before = before if isinstance(before, dict) else {}
-        diff = sorted(k for k in set(before) | set(params) if before.get(k) != params.get(k))
+        diff = sorted(k for k in set(before) | set(params)
+                      if before.get(k) != params.get(k) and k not in EXECUTION_ONLY)
         reasons.append(f"parameters changed ({', '.join(diff)})" if diff else "parameters changed")
     if old.get("library") != components["library"]:
         files = changed_files(record.get("library_files") or {}, library) if record.get("library_files") else []
