@@ -90,6 +90,20 @@ def test_informativeness_curve_on_separable_data():
         ev_inf.ClassifierRecipe(classifier="svm")
 
 
+def test_informativeness_fits_in_two_processes_equal_one_process():
+    # The collection notebook's curve runs its (shots, seed) fits in its workers: the same numbers.
+    rng = np.random.default_rng(1)
+    labels = np.repeat([0, 1, 2], 8)
+    x = rng.normal(size=(24, 5, 63)).astype(np.float32)
+    x[labels == 1] += 1.0
+    data = {"inputs": x, "labels": labels, "index": np.tile(np.arange(8), 3)}
+    recipe = ev_inf.ClassifierRecipe(classifier="encoder", encoder_steps=8)
+    one = ev_inf.informativeness_curve(data, shots=(1, 2, 4), n_test=3, seeds=(0, 1), recipe=recipe)
+    two = ev_inf.informativeness_curve(data, shots=(1, 2, 4), n_test=3, seeds=(0, 1), recipe=recipe, workers=2)
+    pd.testing.assert_frame_equal(one, two)
+    assert len(set(one["accuracy"])) > 1  # the fits differ, so a mixed-up order would show
+
+
 @pytest.mark.slow  # collects and trains the informativeness probes (~7 s)
 def test_informativeness_cli_writes_curve_csv_and_plot(tmp_path, capsys):
     args = ["--classes", "0,1", "--per-class", "3", "--test", "1", "--shots", "1,2", "--classifier", "raw",

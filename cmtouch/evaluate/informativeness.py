@@ -18,6 +18,7 @@ stored episodes (a collected dataset). :func:`plot_curves` draws it (notebook
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -123,6 +124,7 @@ def informativeness_curve(
     n_test: int = 10,
     seeds: Sequence[int] = (0,),
     recipe: ClassifierRecipe = ClassifierRecipe(),
+    workers: int = 1,
 ) -> pd.DataFrame:
     """Test accuracy of a supervised touch-only classifier by episodes per class.
 
@@ -132,6 +134,8 @@ def informativeness_curve(
       n_test: test episodes per class (indices 0..n_test-1, never trained on).
       seeds: classifier seeds (init and minibatch order).
       recipe: the classifier and its training.
+      workers: processes for the (shots, seed) fits, one torch thread each, at most one per core;
+        the accuracies equal one process's (each fit is seeded by its own task).
 
     Returns:
       Rows of (shots, seed, accuracy, n_train, n_test, n_classes, chance, classifier).
@@ -150,7 +154,7 @@ def informativeness_curve(
     else:
         cfg = FewShotConfig(lr=lr, encoder_steps=recipe.encoder_steps, encoder_batch_size=32, val_fraction=0.0,
                             num_threads=1)  # one thread: no oversubscription stalls
-    rows = []
+    rows, tasks = [], []
     for k in shots:
         tr = train_idx[index[train_idx] < n_test + k]
         per = np.bincount(y_all[tr], minlength=len(classes))
@@ -158,12 +162,30 @@ def informativeness_curve(
             raise ValueError(f"{k} shots need {n_test + k} episodes per class; the smallest class has "
                              f"{per.min() + n_test}")
         for s in seeds:
-            task = FrozenTask(x[tr], y_all[tr], x[test_idx], y_all[test_idx], len(classes), s)
-            acc = _classify(task, classifier, cfg)
-            rows.append({"shots": k, "seed": s, "accuracy": acc, "n_train": len(tr),
+            tasks.append(FrozenTask(x[tr], y_all[tr], x[test_idx], y_all[test_idx], len(classes), s))
+            rows.append({"shots": k, "seed": s, "n_train": len(tr),
                          "n_test": len(test_idx), "n_classes": len(classes), "chance": 1 / len(classes),
                          "classifier": classifier})
-    return pd.DataFrame(rows)
+    for row, acc in zip(rows, _classify_all(tasks, classifier, cfg, workers), strict=True):
+        row["accuracy"] = acc
+    columns = ["shots", "seed", "accuracy", "n_train", "n_test", "n_classes", "chance", "classifier"]
+    return pd.DataFrame(rows, columns=columns)
+
+
+def _classify_all(tasks: list[FrozenTask], classifier: str, cfg: FewShotConfig, workers: int) -> list[float]:
+    """``_classify`` of each task, in order, in up to ``workers`` spawned processes (one per core at most).
+
+    Beside the collection notebook's single-threaded fits the machine's other cores would idle (the
+    curve runs after the collection's workers have finished).
+    """
+    processes = min(workers, len(tasks), os.cpu_count() or 1)
+    if processes <= 1:
+        return [_classify(t, classifier, cfg) for t in tasks]
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    with ProcessPoolExecutor(max_workers=processes, mp_context=get_context("spawn")) as executor:
+        return list(executor.map(_classify, tasks, [classifier] * len(tasks), [cfg] * len(tasks)))
 
 
 def _classify(task: FrozenTask, classifier: str, cfg: FewShotConfig) -> float:
