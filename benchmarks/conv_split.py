@@ -15,6 +15,7 @@ any split's loss from one call's over the run.
 Usage:
   python benchmarks/conv_split.py                       # CMC and CM-GEN, 8 × 50, K = 10, one thread
   python benchmarks/conv_split.py --splits 0 40 20 --steps 30 --json out.json
+  python benchmarks/conv_split.py --precision auto        # what the trainer runs on this CPU (bf16 where native)
 """
 
 from __future__ import annotations
@@ -43,9 +44,22 @@ def _conv_module(model: object, objective: str) -> object:
     return model.objective.decoder if objective == "gen" else model.vision  # type: ignore[attr-defined]
 
 
-def measure(objective: str, splits: list[int], steps: int, warmup: int, batch: int, seq_len: int, k: int) -> list[dict]:
-    """Median step seconds per split, interleaved in this process."""
+def measure(objective: str, splits: list[int], steps: int, warmup: int, shape: tuple[int, int, int],
+            precision: str = "fp32") -> list[dict]:
+    """Median step seconds per split, interleaved in this process.
+
+    Args:
+      shape: (batch, seq_len, k) of a pretraining step.
+      precision: fp32, bf16 (the trainer's autocast) or auto (what the trainer picks on this CPU).
+    """
+    import contextlib
+
     import torch
+
+    from cmtouch.train.distributed import resolve_precision
+
+    batch, seq_len, k = shape
+    precision = resolve_precision(precision, torch.device("cpu"))
 
     from cmtouch.models.touch import Normalizer
     from cmtouch.train import CrossModalModel
@@ -64,7 +78,8 @@ def measure(objective: str, splits: list[int], steps: int, warmup: int, batch: i
         for r in order:
             g = torch.Generator().manual_seed(1000 + i)
             t0 = time.perf_counter()
-            loss = r["model"](hb.touch, hb.v_steps, hb.frames, g)
+            with (torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()):
+                loss = r["model"](hb.touch, hb.v_steps, hb.frames, g)
             r["opt"].zero_grad(set_to_none=True)
             loss.backward()
             r["opt"].step()
@@ -81,7 +96,7 @@ def measure(objective: str, splits: list[int], steps: int, warmup: int, batch: i
             "sec_per_step": sec, "speedup_vs_first": statistics.median(ref["times"]) / sec,
             "loss_step1_absdiff": abs(r["losses"][0] - ref["losses"][0]),
             "loss_max_absdiff": max(abs(a - b) for a, b in zip(r["losses"], ref["losses"])),
-            "threads": torch.get_num_threads(), "steps": steps,
+            "threads": torch.get_num_threads(), "steps": steps, "precision": precision,
         })
     return out
 
@@ -97,6 +112,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seq-len", type=int, default=50)
     p.add_argument("--k", type=int, default=10, help="vision frames per sequence")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "auto"),
+                   help="the trainer's precision (auto: bf16 where this CPU has bf16 instructions)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
 
@@ -107,11 +124,12 @@ def main(argv: list[str] | None = None) -> int:
     configure_cpu(args.threads)
     rows = []
     for objective in args.objectives:
-        rows += measure(objective, args.splits, args.steps, args.warmup, args.batch, args.seq_len, args.k)
+        rows += measure(objective, args.splits, args.steps, args.warmup, (args.batch, args.seq_len, args.k),
+                        args.precision)
     load = os.getloadavg()
     for r in rows:
         r["load_1min"] = load[0]
-        print(f"{r['objective']:>4} {r['B']}x{r['T']} K={r['K']} frames/call {r['frames_per_call']:>3}: "
+        print(f"{r['objective']:>4} {r['precision']} {r['B']}x{r['T']} K={r['K']} frames/call {r['frames_per_call']:>3}: "
               f"{1000 * r['sec_per_step']:7.1f} ms/step  ×{r['speedup_vs_first']:.3f}  "
               f"|Δloss| step 1 {r['loss_step1_absdiff']:.2e}, max {r['loss_max_absdiff']:.2e}")
     print(f"torch {torch.__version__}, {args.threads} thread(s), load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
