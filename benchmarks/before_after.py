@@ -70,16 +70,18 @@ def stage_records(runs: Path) -> dict[str, dict[str, float]]:
 
 
 def stage_cpu(records: dict[str, dict[str, float]], samples: Path) -> dict[str, float]:
-    """Stage → CPU seconds of its kernel's process tree: the last sample of the kernel that started with it."""
-    last: dict[str, tuple[float, float]] = {}  # pid → (first seen, cpu at the last sample)
+    """Stage → CPU seconds of its kernel's process tree: the last sample of the kernel, seen within the stage's
+    span, whose first and last samples are nearest the stage's start and end together (two stages that start
+    together end apart, two that end together started apart)."""
+    seen: dict[str, tuple[float, float, float]] = {}  # pid → (first seen, last seen, cpu at the last sample)
     with samples.open() as f:
         for row in csv.reader(f):
             t, pid, cpu = float(row[0]), row[1], float(row[3])
-            first = last.get(pid, (t, 0.0))[0]
-            last[pid] = (first, cpu)
+            seen[pid] = (seen.get(pid, (t, t, 0.0))[0], t, cpu)
     out = {}
     for name, rec in records.items():
-        near = [(abs(first - rec["start"]), cpu) for first, cpu in last.values() if rec["start"] - 10 <= first <= rec["end"]]
+        near = [(abs(first - rec["start"]) + abs(last - rec["end"]), cpu) for first, last, cpu in seen.values()
+                if first >= rec["start"] - 10 and last <= rec["end"] + 10]
         if near:
             out[name] = min(near)[1]
     return out
@@ -115,7 +117,7 @@ def collection_ratio(dataset: str, sizes: tuple[int, int], per_class: int, steps
     One untimed collection first builds what the first collection of a session builds (YCB collision parts
     under ``$CMTOUCH_CACHE``, compiled scenes), so no timed one pays for it."""
     n0, n = sizes
-    collection_seconds(dataset, COLLECT_AFTER, range(1), 1, 2)
+    collection_seconds(dataset, COLLECT_AFTER, range(1), 2, 2)
     best: dict[tuple[str, int], float] = {}
     for _ in range(repeats):
         for label, settings in (("before", COLLECT_BEFORE), ("after", COLLECT_AFTER)):
@@ -195,6 +197,15 @@ def fewshot_jobs(preset: str, records: dict[str, dict[str, float]], cpu: dict[st
 # ----------------------------------------------------------------------------- main
 
 
+def _repo_relative(path: Path) -> str:
+    """``path`` relative to the git checkout holding it (the page names no path of the writing machine)."""
+    path = path.resolve()
+    for parent in path.parents:
+        if (parent / ".git").exists():
+            return str(path.relative_to(parent))
+    return path.name
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="small")
@@ -232,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
             before, how = after * ratio[key], f"× {ratio[key]:.3f} ({key.split(', ')[1]} step)"
         else:
             before, how = after, "same work (few-shot: its schedule below)"
-        rows.append({"stage": name, "after_s": round(after), "cpu_s": round(cpu.get(name, float("nan"))),
+        rows.append({"stage": name, "after_s": round(after), "cpu_s": round(cpu[name]) if name in cpu else "",
                      "before_s": round(before), "how": how})
 
     after_jobs, before_jobs = fewshot_jobs(args.preset, records, cpu)
@@ -258,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
         f"- **date**: {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC",
         f"- **CPU**: {info.get('cpu_model') or '?'} ({os.cpu_count()} logical CPUs); flags: "
         f"{', '.join(f for f in ('avx2', 'avx512f', 'avx512_bf16', 'amx_bf16') if f in (info.get('cpu_flags') or '').split())}",
-        f"- **the after run**: `{args.runs}`, `make reproduce` {args.after_wall:.0f} s wall; {args.note}",
+        f"- **the after run**: `{_repo_relative(args.runs)}` of its clone, `make reproduce` {args.after_wall:.0f} s wall; "
+        f"{args.note}",
         f"- **load** before the lever measurements: {load0[0]:.2f}, after: {os.getloadavg()[0]:.2f}; they took "
         f"{time.time() - t0:.0f} s{' (--quick: not a measurement)' if args.quick else ''}",
         "",

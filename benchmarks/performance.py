@@ -317,7 +317,7 @@ def pretrain_rows(m: StepMeasure, matmul: float, sizes: Sizes, prec: str) -> lis
     extra = f"{m.seconds * 1e3:.0f} ms a step"
     a = Row(f"pretraining {name}", work, m.gflops, m.conv_gflops, "GFLOP/s",
             f"the step's own conv shapes ({convs}) run alone, fwd+bwd", extra=extra)
-    b = Row(f"pretraining {name}", work, m.gflops, matmul, "GFLOP/s", f"1-thread {sizes.matmul_n}² matmul",
+    b = Row(f"pretraining {name}", work, m.gflops, matmul, "GFLOP/s", f"1-thread {sizes.matmul_n}² {prec} matmul",
             extra=extra)
     outside = 1.0 - m.conv_flops / m.conv_gflops / 1e9 / m.seconds
     a = dataclasses.replace(a, note=(
@@ -557,7 +557,7 @@ def fewshot_row(m: FitMeasure, matmul: float, sizes: Sizes) -> Row:
               f"{' + early stop and refit' if m.used_validation else ''}: {m.flops / 1e9:.2f} GFLOP")
     stage = f"few-shot frozen MLP, {shots}" + ("" if m.group == 1 else f", batched × {m.group}")
     row = Row(stage, recipe, m.gflops, matmul, "GFLOP/s",
-              f"1-thread {sizes.matmul_n}² matmul", extra=f"{1 / m.seconds:.2f} fits/s ({m.seconds:.2f} s a fit)")
+              f"1-thread {sizes.matmul_n}² fp32 matmul", extra=f"{1 / m.seconds:.2f} fits/s ({m.seconds:.2f} s a fit)")
     at_limit = m.flops / matmul / 1e9
     if m.group == 1:
         lever = ("The pipeline trains such fits in batched groups (stacked weights, torch.bmm under one Adam: "
@@ -607,7 +607,7 @@ def extraction_row(m: ExtractMeasure, matmul: float, sizes: Sizes, best: float) 
     """GFLOP/s of a pass against the matmul limit; passes/s beside it."""
     row = Row(f"feature extraction, batch {m.batch}",
               f"one pass: {m.episodes} episodes × {m.steps} steps, MLP + LSTM, every pooling: {m.flops / 1e9:.1f} GFLOP",
-              m.gflops, matmul, "GFLOP/s", f"1-thread {sizes.matmul_n}² matmul",
+              m.gflops, matmul, "GFLOP/s", f"1-thread {sizes.matmul_n}² fp32 matmul",
               extra=f"{1 / m.seconds:.3f} passes/s ({m.seconds:.2f} s a pass)")
     return dataclasses.replace(row, note=(
         f"the LSTM runs {m.steps} dependent steps of [{m.batch}, 128] × [128, 512] matmuls, too small to reach the "
@@ -695,11 +695,13 @@ def measure(sizes: Sizes, runs: Path, note: str = "", progress: Callable[[str], 
     progress("extraction: " + ", ".join(f"batch {e.batch} {1 / e.seconds:.3f} passes/s" for e in extracts))
     matmul_after = matmul_gflops(sizes.matmul_n, sizes.reps, prec)
     matmul = max(matmul_before, matmul_after)
+    # Few-shot fits and extraction run in fp32 whatever the pretraining precision: their limit is an fp32 matmul.
+    matmul_fp32 = matmul if prec == "fp32" else matmul_gflops(sizes.matmul_n, sizes.reps, "fp32")
     for s in steps:
         rows += pretrain_rows(s, matmul, sizes, prec)
-    rows += [fewshot_row(f, matmul, sizes) for f in fits]
+    rows += [fewshot_row(f, matmul_fp32, sizes) for f in fits]
     best_extract = max(e.gflops for e in extracts)
-    rows += [extraction_row(e, matmul, sizes, best_extract) for e in extracts]
+    rows += [extraction_row(e, matmul_fp32, sizes, best_extract) for e in extracts]
     for case in sizes.env_cases:
         ph = measure_physics(case, sizes)
         rows.append(physics_row(ph))
@@ -710,6 +712,9 @@ def measure(sizes: Sizes, runs: Path, note: str = "", progress: Callable[[str], 
                  f"render {rows[-1].rate:.2f} ms/frame")
     limits = [(f"1-thread {sizes.matmul_n}² matmul ({prec}), start of run", matmul_before, "GFLOP/s"),
               (f"1-thread {sizes.matmul_n}² matmul ({prec}), after the compute rows", matmul_after, "GFLOP/s")]
+    if prec != "fp32":
+        limits.append((f"1-thread {sizes.matmul_n}² matmul (fp32), the few-shot and extraction rows' limit",
+                       matmul_fp32, "GFLOP/s"))
     limits += [(f"{s.objective} step's conv shapes alone, fwd+bwd", s.conv_gflops, "GFLOP/s") for s in steps]
     cpus = os.cpu_count() or 1
     load = os.getloadavg()[0]

@@ -54,7 +54,11 @@ def test_every_stage_has_a_row_with_finite_positive_rates(page: tuple[str, list[
         assert ratio >= P.TARGET or r["note"], f"{r['stage']} is below {P.TARGET:.0%} without a note"
         assert f"| {r['stage']} |" in text
     matmul = [r for r in measured if "matmul" in r["limit_what"]]
-    assert matmul and len({r["limit"] for r in matmul}) == 1  # one limit for every row that uses it
+    by_label: dict[str, set[str]] = {}
+    for r in matmul:
+        by_label.setdefault(r["limit_what"], set()).add(r["limit"])
+    assert matmul and all(len(v) == 1 for v in by_label.values())  # one limit for every row that names it
+    assert all("fp32 matmul" in r["limit_what"] for r in matmul if not r["stage"].startswith("pretraining"))
 
 
 @pytest.mark.slow
