@@ -48,7 +48,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-ROOT = Path(__file__).resolve().parents[1]
 #: The collection settings before (c5e734c's preset: MuJoCo's default MSAA, 2 processes) and after.
 COLLECT_BEFORE, COLLECT_AFTER = {"render_samples": 4, "workers": 2}, {"render_samples": 0, "workers": 3}
 #: The few-shot phase: the stages from within on. At c5e734c each ran in one process (no ``workers``), in the
@@ -125,7 +124,7 @@ def collection_ratio(dataset: str, sizes: tuple[int, int], per_class: int, steps
                 sec = collection_seconds(dataset, settings, range(classes), per_class, steps)
                 best[label, classes] = min(best.get((label, classes), float("inf")), sec)
     per_episode = {label: (best[label, n] - best[label, n0]) / ((n - n0) * per_class) for label in ("before", "after")}
-    return {"lever": f"collection, {dataset}", "before": per_episode["before"], "after": per_episode["after"],
+    return {"key": f"collection, {dataset}", "lever": f"collection, {dataset}", "before": per_episode["before"], "after": per_episode["after"],
             "unit": "s an episode (steady rate)", "ratio": per_episode["before"] / per_episode["after"]}
 
 
@@ -137,7 +136,8 @@ def pretraining_ratios(steps: int) -> list[dict[str, Any]]:
     for objective in ("cmc", "gen"):
         rows = conv_split.measure(objective, [0, -1], steps, 3, (8, 50, 10), "auto")
         one, auto = rows[0]["sec_per_step"], rows[1]["sec_per_step"]
-        out.append({"lever": f"pretraining step, {objective} ({rows[0]['precision']})", "before": one, "after": auto,
+        out.append({"key": f"pretraining step, {objective}", "lever": f"pretraining step, {objective} ({rows[0]['precision']})",
+                    "before": one, "after": auto,
                     "unit": "s a step", "ratio": one / auto})
     return out
 
@@ -228,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     levers = [collection_ratio("props", sizes, per_class, 20 if args.quick else 200, repeats),
               collection_ratio("ycb", sizes, per_class, 20 if args.quick else 100, repeats),
               *pretraining_ratios(2 if args.quick else 20)]
-    ratio = {row["lever"].split(",")[0] + "," + row["lever"].split(",")[1].split(" (")[0]: row["ratio"] for row in levers}
+    ratio = {row["key"]: row["ratio"] for row in levers}
 
     rows = []
     for name, rec in records.items():

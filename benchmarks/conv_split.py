@@ -56,13 +56,12 @@ def measure(objective: str, splits: list[int], steps: int, warmup: int, shape: t
 
     import torch
 
+    from cmtouch.models.touch import Normalizer
+    from cmtouch.train import CrossModalModel
     from cmtouch.train.distributed import resolve_precision
 
     batch, seq_len, k = shape
     precision = resolve_precision(precision, torch.device("cpu"))
-
-    from cmtouch.models.touch import Normalizer
-    from cmtouch.train import CrossModalModel
 
     cfg, source, batches = _batches(objective, batch, seq_len, k, warmup + steps)
     torch.manual_seed(0)

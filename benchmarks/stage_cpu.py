@@ -5,7 +5,8 @@ Every ``--every`` seconds, for each ``ipykernel_launcher`` process, appends one 
 kernel's live process tree of user + system time of each process and of its reaped children: a stage's
 worker processes are counted while they live and, once reaped, in their parent's children's times, so
 nothing is counted twice. A stage's CPU seconds are its kernel's last row (``before_after.stage_cpu``
-matches kernels to stage records by start time). Start it before the stage you want, stop it with a signal.
+matches kernels to stage records by their first and last sample times; the start tick is kept for a reader).
+Start it before the stage you want, stop it with a signal.
 
   python benchmarks/stage_cpu.py OUT.csv &
 """
